@@ -5,7 +5,9 @@
 writes DIR/rows.csv (one row per environment: metrics, success reasons, seeds, surface),
 DIR/summary.json (counts, success rates, distributions, machine, times, env-steps/s) and
 DIR/dist_*.png. --devices K shards each chunk over K devices; on a CPU-only machine it makes K
-virtual CPU devices (XLA_FLAGS, set here before jax is imported).
+virtual CPU devices (XLA_FLAGS, set here before jax is imported). --params FILE evaluates
+tuned gains (the summary.json of tuning/optimize_gains.py, or a checkpoint's params.json)
+instead of Table I.
 """
 
 import os
@@ -34,7 +36,7 @@ import pathlib
 import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 
 # isort: split
-from vaufic_jax import batch
+from vaufic_jax import batch, tuning
 
 
 def main() -> None:
@@ -50,12 +52,15 @@ def main() -> None:
         "--noise", type=float, default=batch.DEFAULT_OBSERVER_NOISE_NM, help="torque noise, N m"
     )
     ap.add_argument("--workers", type=int, default=0, help="host processes preparing envs")
+    ap.add_argument("--params", type=pathlib.Path,
+                    help="tuned gains: a tuning summary.json or checkpoint params.json")  # fmt: skip
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
 
+    params = tuning.load_params(args.params) if args.params else None
     rows, summary = batch.evaluate(
-        args.n, seed=args.seed, vision=args.vision, duration_s=args.duration,
+        args.n, seed=args.seed, params=params, vision=args.vision, duration_s=args.duration,
         chunk_size=args.chunk, observer_noise=args.noise, devices=args.devices,
         progress=not args.no_progress, workers=args.workers,
     )  # fmt: skip

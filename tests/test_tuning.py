@@ -9,6 +9,8 @@ differences (h = 1e-5) of the same loss, and the tuner's float32 gradient is com
 the float64 gradient.
 """
 
+import dataclasses
+import json
 import math
 import pathlib
 
@@ -112,7 +114,7 @@ def _synthetic_traj(rng, n=40):
     f_true = rng.normal(3.0, 5.0, (n, 6))
     f_true[:5, 2] = 0.0  # no contact at first
     fields = dict(
-        t_s=np.arange(n) * 0.01, q=rng.standard_normal((n, 7)),
+        t_s=0.009 + np.arange(n) * 0.05, q=rng.standard_normal((n, 7)),
         p_0_ee=rng.standard_normal((n, 3)) * 0.01, R_0_ee=R,
         p_0_d=rng.standard_normal((n, 3)) * 0.01, x_err_ee=rng.standard_normal((n, 6)),
         f_ext_ee=rng.normal(10.0, 5.0, (n, 6)), f_true_ee=f_true,
@@ -138,6 +140,13 @@ def _numpy_terms(tr, cfg, S_ti_min, S_tf_min):
     )
     force = np.mean((t["f_ext_ee"][:, 2] - target) ** 2)
     motion = np.mean(np.sum((1e3 * (t["p_0_ee"] - t["p_0_d"])) ** 2, axis=1))
+    r, w, v, ts = 0.04, 2.0, -0.005, t["t_s"]  # the paper's policy, written out
+    x_d = np.stack([r * np.sin(w * ts), r * (np.cos(w * ts) - 1) + v * ts], axis=1)
+    k, dv = cfg.path_window, []
+    for i in range(len(ts) - k):
+        dp_ee = t["R_0_ee"][i].T @ (t["p_0_ee"][i + k] - t["p_0_ee"][i])
+        dv.append(1e3 * (dp_ee[:2] - (x_d[i + k] - x_d[i])) / (ts[i + k] - ts[i]))
+    path = np.mean(np.sum(np.square(dv), axis=1))
     c = t["in_contact"] > 0
     ang = np.arccos(np.clip(np.sum(t["R_0_ee"][:, :, 2] * -t["surface_normal_0"], 1), -1, 1))
     alignment = np.mean((2 * np.sin(ang[c] / 2) * 180 / np.pi) ** 2)  # = 2 (1 - cos) in deg^2
@@ -149,7 +158,9 @@ def _numpy_terms(tr, cfg, S_ti_min, S_tf_min):
         np.maximum(S_ti_min + cfg.tank_margin_j - t["S_ti_j"], 0) ** 2
         + np.maximum(S_tf_min + cfg.tank_margin_j - t["S_tf_j"], 0) ** 2
     )
-    return dict(force=force, motion=motion, alignment=alignment, contact=lost.mean(), tank=tank)
+    return dict(
+        force=force, motion=motion, path=path, alignment=alignment, contact=lost.mean(), tank=tank
+    )
 
 
 @pytest.mark.parametrize("force_target", ["rho_frc", "f_d"])
@@ -167,6 +178,41 @@ def test_loss_terms_match_numpy_reference(force_target):
     np.testing.assert_allclose(
         float(total), sum(getattr(cfg, k) * ref[k] for k in ref), rtol=LOSS_RTOL
     )
+
+
+def test_path_term_zero_when_wiping_and_large_when_standing_still():
+    """The path term (tool vs policy velocity) is what stops `motion` being gamed."""
+    rng = np.random.default_rng(SEED)
+    tr = _synthetic_traj(rng, n=200)
+    c, s_ = np.cos(0.7), np.sin(0.7)  # a tool frame turned about the base z
+    R = jnp.broadcast_to(jnp.asarray([[c, -s_, 0], [s_, c, 0], [0, 0, 1]]), tr.R_0_ee.shape)
+    x_d = jax.vmap(paper_policy().motion_ee)(tr.t_s)[:, :3]
+    cfg, params = tuning.LossConfig(), controller.make_params()
+    term = jax.jit(lambda tr: tuning.loss_terms(tr, params, cfg)["path"])
+    wiping = dataclasses.replace(tr, R_0_ee=R, p_0_ee=0.3 + x_d @ R[0].T)
+    still = dataclasses.replace(wiping, p_0_ee=jnp.zeros_like(tr.p_0_ee))
+    assert float(term(wiping)) < 1e-3
+    assert 4000 < float(term(still)) < 7000  # ~ (r w)^2 = (80 mm/s)^2, less the chord
+    with pytest.raises(tuning.TuningError, match="path_window"):
+        tuning.LossConfig(path_window=0).validate()
+
+
+def test_load_params_from_summary_and_checkpoint(tmp_path):
+    tuned = {"K_max_ee": [1500.0, 900, 12, 300, 200, 250], "C_m": 1.2, "alpha": 0.5}
+    (tmp_path / "summary.json").write_text(json.dumps({"table1": {}, "tuned": tuned}))
+    (tmp_path / "params.json").write_text(json.dumps({"step": 3, "params": tuned}))
+    for f in ("summary.json", "params.json"):
+        p = tuning.load_params(tmp_path / f)
+        np.testing.assert_allclose(p.K_max_ee, tuned["K_max_ee"])
+        assert float(p.C_m) == pytest.approx(1.2) and float(p.xi) == float(
+            controller.make_params().xi
+        )
+    (tmp_path / "bad.json").write_text(json.dumps({"tuned": {"C_m": -1.0}}))
+    with pytest.raises(controller.InvalidParameterError):
+        tuning.load_params(tmp_path / "bad.json")
+    (tmp_path / "other.json").write_text("{}")
+    with pytest.raises(tuning.TuningError, match="neither"):
+        tuning.load_params(tmp_path / "other.json")
 
 
 def test_loss_config_from_cli_and_json():

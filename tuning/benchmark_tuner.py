@@ -196,9 +196,10 @@ def _plot(out: dict, path: pathlib.Path) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", type=pathlib.Path)
-    ap.add_argument("--n-train", type=int, default=2)
-    ap.add_argument("--duration", type=float, default=3.0, help="s per training rollout")
-    ap.add_argument("--grad-steps", type=int, default=8)
+    d = tuning.TunerConfig()
+    ap.add_argument("--n-train", type=int, default=d.n_train)
+    ap.add_argument("--duration", type=float, default=d.duration_s, help="s per training rollout")
+    ap.add_argument("--grad-steps", type=int, default=6)
     ap.add_argument("--seed", type=int, default=0, help="ES seed")
     ap.add_argument("--measure-cost", action="store_true")
     ap.add_argument("--cost-only", action="store_true", help="skip the tuner comparison")

@@ -16,28 +16,59 @@ What is differentiated, and how (every choice named):
   exact law for every evaluation. Physics: `solver_iterations=1` during training (reverse
   mode cannot go through MJX's solver `while_loop` otherwise: mjx_facts.md); the scene's
   normal iterations for evaluation.
+- Horizon: 12 s of simulated time per training rollout by default (a flag), 20 s for
+  evaluation. With Table I's rho_align(0) = 0 and rho_min = 0.001, rho_align rises
+  logistically and the tool does not wipe for the first ~5 s: on two training curvatures
+  (20 s, Table I, measured) the mean rho_align is 0.04 over 2-5 s, 0.48 over 5-8 s and 1.00
+  after 8 s, and the path error (below) is 6500 (mm/s)^2 over 2-5 s (a tool standing still
+  scores ~6400), 4200 over 5-8 s and 780 after 8 s. A 5 s horizon therefore sees only the
+  ramp, where standing still is as good as wiping and the gains barely matter; 12 s holds
+  the contact transient, the ramp and 4 s of wiping at full stiffness.
 - Memory: `LoopConfig(checkpoint=True)`, a `jax.checkpoint` around every 1 kHz step, so
-  reverse mode stores one loop carry per step (~tens of kB) and recomputes the step's
-  intermediates; without it the tape holds every intermediate of every step and a 20 s
-  gradient does not fit. We keep the full horizon rather than truncating backpropagation:
-  the gains act through slow state (rho_align, the tanks, the force integral), which a
-  truncated window would cut, and truncation biases the gradient. Measured cost:
-  `tuning/benchmark_tuner.py --measure-cost`.
+  reverse mode stores one loop carry per step and recomputes the step's intermediates.
+  Full horizon rather than truncated backpropagation, because the gains act through slow
+  state: cutting the whole carry every 0.5 s zeroes d/dC_m and d/dalpha (they act through
+  rho_align), and cutting only the physics state changed the 5 s gradient by 2-5x per
+  component (measured on one curvature). Measured cost (`benchmark_tuner.py
+  --measure-cost`, 2-core CPU): one value_and_grad of the full 20 s on 8 curvatures 281 s
+  vs 36 s forward (7.9x), 1.44 GB RSS high-water (compile included).
 - Batch: each environment's gradient is taken separately inside `lax.map` (a scan over the
   environments) and averaged, so memory is one environment's tape and not the batch's. A
   `lax.map` and not a `vmap`, because the loop's vision capture is a `lax.cond` on the step
   index, which vmap turns into a select that casts a depth frame every step (~45x slower,
   measured); unbatched, the cond stays a branch.
+- Exploding gradients: through 5 s of contact most curvatures give per-environment gradient
+  norms of 1-30, but some (a saddle, often) give 1e4-3e10 at some parameter values: the
+  contact dynamics are chaotic there. Each environment's gradient is clipped to
+  `clip_factor` (3) x the batch's median norm before averaging.
+- Float32: the tuner's float32 gradient agrees with the float64 gradient to ~0.2 %, and the
+  float64 gradient with float64 central differences to ~1e-6 (0.2 s in contact; tests).
+  The float32 loss itself is rough: it jumps by ~0.5 % between parameters 3e-3 apart in
+  log space (rounding amplified by the contact dynamics), so float32 finite differences,
+  and any gradient-free method, see noise that the gradient does not.
 - Vision: "jax" (depth frames cast against the height field and the JAX PCA pipeline) by
   default, so gamma sees the estimated local curvature l_s; "oracle" gives l_s = 0 and
-  hence no gradient for gamma.
+  hence no gradient for gamma. No frame is released before 300 ms (the latency).
 - Failures: an environment that fails (NaN / blow-up, `Trajectory.failed`) or whose gradient
   is not finite is left out of the batch mean of that step (counted in the step's report).
 
 Loss (per environment, from the recorded `Trajectory`; `LossConfig` holds the weights):
     force      MSE of f_ext_ee z (observer estimate, as the paper's metric) against
                rho_frc f_d z (force_target="rho_frc", the paper's Fig. 3c) or f_d z [N^2]
-    motion     mean |p_0_ee - p_0_d|^2 [mm^2]
+    motion     mean |p_0_ee - p_0_d|^2 [mm^2] (the paper's motion metric)
+    path       mean |v_ee - v_d|^2 in the tool plane (ee x, y) [(mm/s)^2]: v_ee the tool's
+               velocity R_0_ee(t)^T (p_0_ee(t + tau) - p_0_ee(t)) / tau, v_d the policy's
+               (x_d(t + tau) - x_d(t)) / tau, tau = `path_window` recorded samples (0.1 s at
+               the default record_every). Needed because `motion` alone is gameable: while
+               rho_align <= realign_rho the law resets p_0_d to p_0_ee, so gains that keep
+               rho_align at 0 (alpha, xi large, C_m small) make motion = 0 while the tool
+               never wipes; a (1+1)-ES found exactly that (loss 28 -> 13.6 in 97
+               evaluations, measured) before this term existed. A velocity and not a
+               position against the path anchored at t = 0, because the law re-anchors the
+               policy where the hold ends: a position error would then hold a constant
+               offset x_d(t_release) - x_d(0) that oscillates with the release time (the
+               circle), a velocity error does not. A tool that stands still scores
+               |v_d|^2 ~ (r w)^2 = 6400 (mm/s)^2.
     alignment  mean over contact samples of 2 (1 - cos a) (180/pi)^2 ~ a^2 [deg^2], a the
                angle between the tool z and the true normal into the surface; the contact
                mask (true normal force > 0.5 N) is a stop-gradient weight
@@ -45,8 +76,9 @@ Loss (per environment, from the recorded `Trajectory`; `LossConfig` holds the we
                fraction of time out of contact (f_min = 0.5 N, width 0.5 N) [-]
     tank       mean relu(S_min + margin - S)^2 over both tanks [J^2]: tank depletion
 Default weights make each term ~1 at a "bad but plausible" level: force 1 per N^2 (1 N RMS),
-motion 0.01 per mm^2 (10 mm RMS), alignment 0.1 per deg^2 (~3 deg), contact 10 (10 % of the
-time out of contact), tank 10 per J^2 (0.3 J below the margin).
+motion 0.01 per mm^2 (10 mm RMS), path 0.01 per (mm/s)^2 (10 mm/s RMS; standing still costs
+64), alignment 0.1 per deg^2 (~3 deg), contact 10 (10 % of the time out of contact), tank 10
+per J^2 (0.3 J below the margin).
 """
 
 from __future__ import annotations
@@ -141,6 +173,16 @@ def params_json(params: ControllerParams, names: Sequence[str]) -> dict[str, Any
     return {n: np.asarray(getattr(params, n)).tolist() for n in names}
 
 
+def load_params(path: str | pathlib.Path) -> ControllerParams:
+    """Table I with the tuned values of a run: its `summary.json` ("tuned") or a
+    checkpoint's `params.json` ("params"); validated by `make_params`."""
+    doc = json.loads(pathlib.Path(path).read_text())
+    values = doc.get("tuned", doc.get("params"))
+    if not isinstance(values, dict):
+        raise TuningError(f"{path} has neither 'tuned' (summary.json) nor 'params' (checkpoint)")
+    return controller.make_params(**values)
+
+
 # ----------------------------------------------------------------------------------------------
 # Loss
 
@@ -151,6 +193,7 @@ class LossConfig:
 
     force: float = 1.0  # per N^2
     motion: float = 0.01  # per mm^2
+    path: float = 0.01  # per (mm/s)^2
     alignment: float = 0.1  # per deg^2
     contact: float = 10.0  # per unit fraction of time out of contact
     tank: float = 10.0  # per J^2
@@ -158,8 +201,9 @@ class LossConfig:
     contact_force_n: float = 0.5  # f_min of the contact-loss sigmoid (= rollout.CONTACT_FORCE_N)
     contact_width_n: float = 0.5  # width of the sigmoid
     tank_margin_j: float = 0.5  # penalty starts at S_min + margin
+    path_window: int = 10  # recorded samples over which the path velocity is taken
 
-    TERMS = ("force", "motion", "alignment", "contact", "tank")
+    TERMS = ("force", "motion", "path", "alignment", "contact", "tank")
 
     def validate(self) -> LossConfig:
         for t in self.TERMS:
@@ -170,6 +214,8 @@ class LossConfig:
             raise TuningError(f"force_target must be rho_frc or f_d, got {self.force_target!r}")
         if not (self.contact_width_n > 0 and self.tank_margin_j >= 0):
             raise TuningError("contact_width_n must be > 0 and tank_margin_j >= 0")
+        if self.path_window < 1:
+            raise TuningError(f"path_window must be >= 1 sample, got {self.path_window}")
         return self
 
     @classmethod
@@ -193,9 +239,15 @@ class LossConfig:
 
 
 def loss_terms(
-    traj: rollout.Trajectory, params: ControllerParams, cfg: LossConfig
+    traj: rollout.Trajectory,
+    params: ControllerParams,
+    cfg: LossConfig,
+    policy: WipingPolicy | None = None,
 ) -> dict[str, jax.Array]:
-    """The unweighted terms (scalars) of one environment's trajectory (module docstring)."""
+    """The unweighted terms (scalars) of one environment's trajectory (module docstring).
+
+    policy: the trajectory's policy (default: the paper's), for the path velocity."""
+    policy = paper_policy() if policy is None else policy
     fz = traj.f_ext_ee[:, 2]
     fd = traj.f_d_ee[:, 2]
     target = traj.rho_frc * fd if cfg.force_target == "rho_frc" else fd
@@ -203,6 +255,16 @@ def loss_terms(
 
     e_mm = 1e3 * (traj.p_0_ee - traj.p_0_d)
     motion = jnp.mean(jnp.sum(e_mm**2, axis=-1))
+
+    # Path: tool velocity in the tool plane against the policy's, over `path_window` samples.
+    k = cfg.path_window
+    if traj.t_s.shape[0] <= k:
+        raise TuningError(f"path_window={k} needs more than {k} recorded samples")
+    x_d = jax.vmap(policy.motion_ee)(traj.t_s)[:, :2]  # (n, 2) ee frame
+    tau = (traj.t_s[k:] - traj.t_s[:-k])[:, None]  # (n - k, 1) [s]
+    dp_ee = jnp.einsum("nji,nj->ni", traj.R_0_ee[:-k], traj.p_0_ee[k:] - traj.p_0_ee[:-k])
+    dv_mm_s = 1e3 * (dp_ee[:, :2] - (x_d[k:] - x_d[:-k])) / tau
+    path = jnp.mean(jnp.sum(dv_mm_s**2, axis=-1))
 
     contact = jax.lax.stop_gradient(traj.in_contact.astype(fz.dtype))
     cos = jnp.sum(traj.R_0_ee[:, :, 2] * -traj.surface_normal_0, axis=-1)
@@ -222,6 +284,7 @@ def loss_terms(
     return {
         "force": force,
         "motion": motion,
+        "path": path,
         "alignment": alignment,
         "contact": contact_loss,
         "tank": tank,
@@ -299,7 +362,7 @@ def make_loss_fn(
     def loss(theta, scene, key):
         params = to_params(theta, base)
         traj = rollout_fn(params, scene, policy, key, model=model, config=config)
-        terms = loss_terms(traj, params, loss_cfg)
+        terms = loss_terms(traj, params, loss_cfg, policy)
         return weighted(terms, loss_cfg), (terms, traj.failed)
 
     return loss
@@ -389,7 +452,7 @@ class TunerConfig:
     steps: int = 20
     n_train: int = 4
     train_seed: int = 0
-    duration_s: float = 5.0  # simulated s per training rollout (rho_align ramps over ~8 s)
+    duration_s: float = 12.0  # simulated s per training rollout (rho_align ramps over ~8 s)
     learning_rate: float = 0.1  # adam, in log space: ~10 % per step at most
     clip_factor: float | None = 3.0  # per-env gradient clip, x the batch median norm
     temperature: float = 0.05  # smooth-law width
@@ -745,6 +808,7 @@ HELDOUT_METRICS = (
     ("motion_mae_x_mm", "motion MAE x [mm]"),
     ("motion_mae_y_mm", "motion MAE y [mm]"),
     ("motion_mae_z_mm", "motion MAE z [mm]"),
+    ("loss_path", "path velocity error [(mm/s)^2]"),
     ("alignment_mean_deg", "alignment error [deg]"),
     ("contact_loss_fraction", "contact loss [-]"),
     ("tank_impedance_min_j", "min S_t,i [J]"),
