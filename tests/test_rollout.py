@@ -88,6 +88,32 @@ def test_vision_is_held_until_its_latency(setup):
     assert np.all(tr.theta_rad[(k >= 300) & (k < 320)] > np.radians(0.5))
 
 
+@pytest.mark.slow
+def test_truncated_backprop_cuts_the_gradient_only_between_windows(setup):
+    """truncate_steps: the same forward values; the gradient of a loss on the first window
+    is the full one, that of the second window loses what flows in through its start."""
+    cfg = rollout.LoopConfig(duration_s=0.06, vision="oracle", record_every=10)
+    cut = cfg.replace(truncate_steps=30)
+    m = rollout.put_model(robot.load_model(solver_iterations=1))  # reverse mode: 1 iteration
+
+    def window_losses(log_k, config):
+        p = controller.make_params()
+        p = p.replace(K_max_ee=p.K_max_ee.at[:3].set(jnp.exp(log_k)))
+        tr = rollout.rollout(
+            p, setup["scene"], paper_policy(), jax.random.PRNGKey(0), model=m, config=config
+        )
+        e = jnp.sum((tr.p_0_ee - tr.p_0_d) ** 2, axis=-1) + jnp.sum(tr.tau_nm**2, axis=-1)
+        return jnp.stack([e[:3].sum(), e[3:].sum()]), e
+
+    f = jax.jit(jax.jacrev(window_losses, has_aux=True), static_argnums=1)
+    (g_full, e_full), (g_cut, e_cut) = (f(jnp.log(500.0), c) for c in (cfg, cut))
+    np.testing.assert_allclose(e_cut, e_full, rtol=1e-6)  # two XLA programs: 1 ulp apart
+    np.testing.assert_allclose(g_cut[0], g_full[0], rtol=1e-6)
+    assert np.isfinite(g_cut[1]) and abs(g_cut[1] - g_full[1]) > 1e-3 * abs(g_full[1])
+    with pytest.raises(rollout.LoopConfigError, match="truncate_steps"):
+        cfg.replace(truncate_steps=15).validate()
+
+
 def test_config_errors():
     with pytest.raises(rollout.LoopConfigError, match="latency"):
         rollout.LoopConfig(vision_latency_steps=400, vision_period_steps=333).validate()

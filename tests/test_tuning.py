@@ -271,6 +271,18 @@ def test_outlier_gradient_is_clipped_to_a_multiple_of_the_median():
     assert scale[2] < 0.05
 
 
+def test_direction_aggregate_averages_unit_gradients():
+    f = tuning.make_value_and_grad(_fake_loss, aggregate="direction")
+    theta = {"C_m": jnp.asarray(0.0), "K_max_ee": jnp.zeros(6)}
+    targets = np.array([1.0, -2.0, 1e6])  # gradients of opposite sign, one exploding
+    _, grad, info = f(theta, (jnp.asarray(targets), jnp.zeros(3)), jnp.zeros((3, 2), jnp.uint32))
+    unit_c_m = -2 * targets / info["grad_norm"]  # each env's d/dC_m over its norm
+    np.testing.assert_allclose(grad["C_m"], np.mean(unit_c_m), rtol=1e-5)
+    assert abs(float(grad["C_m"])) < 0.1  # one vote each: the outlier does not dominate
+    with pytest.raises(tuning.TuningError, match="aggregate"):
+        tuning.make_value_and_grad(_fake_loss, aggregate="median")
+
+
 def _fake_tune(tmp_path, steps, resume, lr=0.1):
     cfg = tuning.TunerConfig(names=("K_max_ee", "C_m"), steps=steps, n_train=2, learning_rate=lr)
     data = ((jnp.array([0.0, 1.0]), jnp.zeros(2)), jnp.zeros((2, 2), jnp.uint32))

@@ -38,7 +38,7 @@ def _setup(n: int, duration_s: float, cfg: tuning.TunerConfig, checkpoint: bool 
     base = controller.make_params()
     loss = tuning.make_loss_fn(
         tuning.train_model(),
-        tuning.train_config(duration_s, cfg.temperature, cfg.vision, checkpoint),
+        tuning.train_config(duration_s, cfg.temperature, cfg.vision, checkpoint, cfg.truncate_s),
         cfg.loss,
         base,
     )
@@ -104,13 +104,19 @@ def measure_cost(n: int, duration_s: float, extra: list[str]) -> dict:
 
 
 def tuner_vs_baseline(a: argparse.Namespace) -> dict:
-    cfg = tuning.TunerConfig(n_train=a.n_train, duration_s=a.duration, steps=a.grad_steps)
+    cfg = tuning.TunerConfig(
+        n_train=a.n_train, duration_s=a.duration, steps=a.grad_steps, truncate_s=a.truncate or None
+    ).validate()
     scenes, keys, kinds, base, loss = _setup(a.n_train, a.duration, cfg)
     theta0 = tuning.from_params(base, cfg.names)
     t0 = time.perf_counter()
     value = tuning.make_value(loss).lower(theta0, scenes, keys).compile()
     t1 = time.perf_counter()
-    vg = tuning.make_value_and_grad(loss, cfg.clip_factor).lower(theta0, scenes, keys).compile()
+    vg = (
+        tuning.make_value_and_grad(loss, cfg.clip_factor, cfg.aggregate)
+        .lower(theta0, scenes, keys)
+        .compile()
+    )
     t2 = time.perf_counter()
     _, t_fwd = _timed(value, theta0, scenes, keys)
     _, t_fwd2 = _timed(value, theta0, scenes, keys)
@@ -200,6 +206,8 @@ def main() -> None:
     ap.add_argument("--n-train", type=int, default=d.n_train)
     ap.add_argument("--duration", type=float, default=d.duration_s, help="s per training rollout")
     ap.add_argument("--grad-steps", type=int, default=6)
+    ap.add_argument("--truncate", type=float, default=d.truncate_s,
+                    help="truncated backprop window, s (0: full horizon)")  # fmt: skip
     ap.add_argument("--seed", type=int, default=0, help="ES seed")
     ap.add_argument("--measure-cost", action="store_true")
     ap.add_argument("--cost-only", action="store_true", help="skip the tuner comparison")

@@ -35,11 +35,15 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap.add_argument("--train-seed", type=int, default=d.train_seed)
     ap.add_argument("--duration", type=float, default=d.duration_s, help="s per training rollout")
     ap.add_argument("--lr", type=float, default=d.learning_rate, help="adam, log space")
+    ap.add_argument("--aggregate", default=d.aggregate, choices=tuning.AGGREGATES,
+                    help="how per-curvature gradients combine")  # fmt: skip
     ap.add_argument("--clip-factor", type=float, default=d.clip_factor,
                     help="per-env gradient clip, x the batch median norm (0: off)")  # fmt: skip
     ap.add_argument("--temperature", type=float, default=d.temperature, help="smooth-law width")
     ap.add_argument("--vision", default=d.vision, choices=["jax", "oracle", "none"])
     ap.add_argument("--no-checkpoint", action="store_true", help="no jax.checkpoint per step")
+    ap.add_argument("--truncate", type=float, default=d.truncate_s,
+                    help="truncated backprop window, s (0: full horizon)")  # fmt: skip
     ap.add_argument("--force-gains", action="store_true", help="also tune K_p, K_i, delta_c")
     ap.add_argument("--loss-config", type=pathlib.Path, help="JSON of LossConfig fields")
     ap.add_argument("--weights", default="", help='e.g. "force=1,motion=0.02,contact=5"')
@@ -55,9 +59,10 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     names = tuning.DEFAULT_NAMES + (tuning.FORCE_NAMES if a.force_gains else ())
     cfg = tuning.TunerConfig(
         names=names, steps=a.steps, n_train=a.n_train, train_seed=a.train_seed,
-        duration_s=a.duration, learning_rate=a.lr, clip_factor=a.clip_factor or None,
+        duration_s=a.duration, learning_rate=a.lr, aggregate=a.aggregate,
+        clip_factor=a.clip_factor or None,
         temperature=a.temperature, vision=a.vision,
-        checkpoint=not a.no_checkpoint, loss=loss, n_heldout=a.n_heldout,
+        checkpoint=not a.no_checkpoint, truncate_s=a.truncate or None, loss=loss, n_heldout=a.n_heldout,
         heldout_seed=a.heldout_seed, eval_duration_s=a.eval_duration,
     ).validate()  # fmt: skip
     return cfg, a

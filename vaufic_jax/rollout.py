@@ -59,6 +59,10 @@ class LoopConfig:
     record_every: the trajectory keeps every n-th step (memory: 20 000 steps x batch).
     checkpoint: `jax.checkpoint` each step, so reverse mode stores one carry per step
       instead of every intermediate (needed for 20 s gradients; see tuning).
+    truncate_steps: reverse mode only: cut the gradient through the loop state (physics,
+      controller, observer, vision) every n steps, i.e. truncated backpropagation through
+      time in windows of n steps (0: the full horizon). Forward values are unchanged. A
+      multiple of record_every.
     """
 
     duration_s: float = static_field(default=20.0)
@@ -70,6 +74,7 @@ class LoopConfig:
     depth_noise: bool = static_field(default=True)
     record_every: int = static_field(default=10)
     checkpoint: bool = static_field(default=False)
+    truncate_steps: int = static_field(default=0)
     options: ControllerOptions = static_field(default=ControllerOptions())
 
     @property
@@ -86,6 +91,11 @@ class LoopConfig:
         if self.record_every < 1 or self.n_steps % self.record_every:
             raise LoopConfigError(
                 f"record_every={self.record_every} must divide the {self.n_steps} steps"
+            )
+        if self.truncate_steps < 0 or self.truncate_steps % self.record_every:
+            raise LoopConfigError(
+                f"truncate_steps={self.truncate_steps} must be >= 0 and a multiple of "
+                f"record_every={self.record_every}"
             )
         if self.vision_period_steps < 1 or self.vision_latency_steps < 0:
             raise LoopConfigError("vision_period_steps must be >= 1 and latency >= 0")
@@ -344,5 +354,14 @@ def rollout(
     carry = init_carry(params, scene, policy, key, m, config)
     block = make_block(params, scene, policy, key, m, config)
     n_blocks = config.n_steps // config.record_every
-    carry, recs = jax.lax.scan(lambda c, _: block(c), carry, None, length=n_blocks)
+    if config.truncate_steps:
+        every = config.truncate_steps // config.record_every
+
+        def body(c, i):
+            cut = (i > 0) & (i % every == 0)
+            return block(jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x), c))
+
+        carry, recs = jax.lax.scan(body, carry, jnp.arange(n_blocks))
+    else:
+        carry, recs = jax.lax.scan(lambda c, _: block(c), carry, None, length=n_blocks)
     return finish(recs, scene, carry)

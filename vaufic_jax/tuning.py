@@ -325,13 +325,22 @@ def scenes_from_seed(
 
 
 def train_config(
-    duration_s: float, temperature: float, vision: str = "jax", checkpoint: bool = True
+    duration_s: float,
+    temperature: float,
+    vision: str = "jax",
+    checkpoint: bool = True,
+    truncate_s: float | None = None,
 ) -> rollout.LoopConfig:
-    """Loop configuration of a training rollout: smooth law, checkpointed steps."""
+    """Loop configuration of a training rollout: smooth law, checkpointed steps, backprop
+    truncated every `truncate_s` (None: the full horizon)."""
     opts = ControllerOptions(smoothing=Smoothing(enabled=True, temperature=temperature))
-    return rollout.LoopConfig(
+    config = rollout.LoopConfig(
         duration_s=duration_s, vision=vision, checkpoint=checkpoint, options=opts
-    ).validate()
+    )
+    if truncate_s is not None:
+        steps = round(truncate_s / config.dt_s)
+        config = config.replace(truncate_steps=steps - steps % config.record_every)
+    return config.validate()
 
 
 def train_model() -> Any:
@@ -373,17 +382,29 @@ def _batch_mean(values: jax.Array, ok: jax.Array) -> jax.Array:
     return jnp.sum(w * values, axis=0) / jnp.maximum(jnp.sum(ok), 1)
 
 
-def make_value_and_grad(loss_fn: Callable, clip_factor: float | None = 3.0) -> Callable:
+AGGREGATES = ("direction", "clip", "mean")
+
+
+def make_value_and_grad(
+    loss_fn: Callable, clip_factor: float | None = 3.0, aggregate: str = "clip"
+) -> Callable:
     """Jitted f(theta, scenes, keys) -> (mean loss, grad, info) over a batch (leading axis).
 
     Each environment's value_and_grad is taken inside `lax.map` (one tape at a time). The
-    environments that failed or gave non-finite gradients are left out of the mean, and each
-    remaining environment's gradient is clipped to `clip_factor` times the batch's median
-    gradient norm (None: no clipping): on some curvatures the gradient through 5 s of contact
-    explodes (measured: norm 3e8 on one of 4 training curvatures, 1-10 on the others), and
-    one such environment would otherwise set the whole step's direction.
+    environments that failed or gave non-finite gradients are left out of the mean. How the
+    remaining ones are combined (`aggregate`):
+      "direction": the mean of the unit gradients, each environment votes with a direction
+        and its norm is dropped (adam discards the overall scale anyway);
+      "clip": each gradient clipped to `clip_factor` times the batch's median norm (None:
+        no clipping), then the mean;
+      "mean": the plain mean.
+    On some curvatures the gradient through seconds of contact explodes (measured: norms
+    1e4-4e11 on one of 4 training curvatures, 1-300 on the others), and one such
+    environment would otherwise set the whole step's direction.
     info: {"loss", "grad_norm", "clip_scale": (n,), "terms": {name: (n,)}, "ok": (n,) bool}.
     """
+    if aggregate not in AGGREGATES:
+        raise TuningError(f"aggregate must be one of {AGGREGATES}, got {aggregate!r}")
     vg = jax.value_and_grad(loss_fn, has_aux=True)
 
     def one(theta, sk):
@@ -394,7 +415,9 @@ def make_value_and_grad(loss_fn: Callable, clip_factor: float | None = 3.0) -> C
     @jax.jit
     def f(theta, scenes, keys):
         vals, terms, grads, norms, ok = jax.lax.map(lambda sk: one(theta, sk), (scenes, keys))
-        if clip_factor is None:
+        if aggregate == "direction":
+            scale = 1.0 / jnp.maximum(norms, 1e-30)
+        elif aggregate == "mean" or clip_factor is None:
             scale = jnp.ones_like(norms)
         else:
             median = jnp.nanmedian(jnp.where(ok, norms, jnp.nan))
@@ -454,10 +477,12 @@ class TunerConfig:
     train_seed: int = 0
     duration_s: float = 12.0  # simulated s per training rollout (rho_align ramps over ~8 s)
     learning_rate: float = 0.1  # adam, in log space: ~10 % per step at most
-    clip_factor: float | None = 3.0  # per-env gradient clip, x the batch median norm
+    aggregate: str = "direction"  # how per-env gradients combine (make_value_and_grad)
+    clip_factor: float | None = 3.0  # aggregate="clip": x the batch median norm
     temperature: float = 0.05  # smooth-law width
     vision: str = "jax"
     checkpoint: bool = True
+    truncate_s: float | None = None  # truncated backprop window [s] (None: full horizon)
     loss: LossConfig = LossConfig()
     n_heldout: int = 8
     heldout_seed: int = 1
@@ -470,6 +495,12 @@ class TunerConfig:
             raise TuningError("steps >= 0, n_train >= 1 and n_heldout >= 0 are needed")
         if self.train_seed == self.heldout_seed:
             raise TuningError("the held-out seed must differ from the training seed")
+        if self.truncate_s is not None and not 0 < self.truncate_s <= self.duration_s:
+            raise TuningError(
+                f"truncate_s must be in (0, duration_s] or None, got {self.truncate_s}"
+            )
+        if self.aggregate not in AGGREGATES:
+            raise TuningError(f"aggregate must be one of {AGGREGATES}, got {self.aggregate!r}")
         if self.clip_factor is not None and not self.clip_factor > 0:
             raise TuningError(f"clip_factor must be > 0 or None, got {self.clip_factor}")
         if not (self.learning_rate > 0 and self.temperature > 0 and self.duration_s > 0):
@@ -600,11 +631,13 @@ def tune(
     if value_and_grad is None:
         loss_fn = make_loss_fn(
             train_model(),
-            train_config(cfg.duration_s, cfg.temperature, cfg.vision, cfg.checkpoint),
+            train_config(
+                cfg.duration_s, cfg.temperature, cfg.vision, cfg.checkpoint, cfg.truncate_s
+            ),
             cfg.loss,
             base,
         )
-        value_and_grad = make_value_and_grad(loss_fn, cfg.clip_factor)
+        value_and_grad = make_value_and_grad(loss_fn, cfg.clip_factor, cfg.aggregate)
     opt = _optimizer(cfg)
     if resume and (ckpt / "state.npz").exists():
         step0, theta, opt_state, history = load_checkpoint(ckpt, cfg)
