@@ -302,6 +302,10 @@ def test_tune_resume_continues_optimizer_state(tmp_path: pathlib.Path):
         [h["loss"] for h in resumed.history], [h["loss"] for h in straight.history], rtol=1e-6
     )
     assert straight.history[-1]["loss"] < straight.history[0]["loss"]
+    losses = [h["loss"] for h in straight.history]
+    assert straight.best_step == int(np.argmin(losses))
+    best = straight.history[straight.best_step]["params"]
+    np.testing.assert_allclose(straight.best_params.K_max_ee, best["K_max_ee"], rtol=1e-6)
     ckpt = tmp_path / "b" / "checkpoint"
     assert (ckpt / "params.json").exists() and (ckpt / "state.npz").exists()
     # theta stays in its box (the fake optimum of K_max z = 2 * target is below 1 N/m in log)

@@ -3,6 +3,7 @@ and the cost of one gradient of the full 20 s experiment.
 
     python tuning/benchmark_tuner.py --out DIR                 # DIR/tuner_vs_baseline.{png,json}
     python tuning/benchmark_tuner.py --out DIR --measure-cost  # DIR/cost.json as well
+    python tuning/benchmark_tuner.py --out DIR --cost-only --gradient-quality 0,3
 
 Counting: one rollout = one environment simulated over the training horizon. An ES
 evaluation costs n_train rollouts. A gradient step (forward + backward of every
@@ -11,12 +12,19 @@ the forward loss) measured in this run on the same batch and compiled functions.
 methods optimise the same training objective (smooth law, 1 solver iteration) and start at
 Table I; the ES gets the budget the gradient steps used.
 
+--gradient-quality W,W,..: at Table I on the training batch, the cosine between the
+tuner's gradient (per aggregate, backprop truncated every W s, 0 = the full horizon) and
+the slope the loss shows over a large step, central differences of +-h (--fd-step, 0.1 in
+log space, ~10 %) per parameter: what an optimiser would want to follow through chaotic
+contact, where the local gradient and the finite-scale slope differ. DIR/gradient_quality.json.
+
 --measure-cost: time and RSS high-water of one value_and_grad of the full 20 s experiment
 on --cost-n (8) curvatures vs the forward loss of the same batch, each in a subprocess
 (RSS is per process), compile time reported apart.
 """
 
 import argparse
+import dataclasses
 import json
 import pathlib
 import resource
@@ -34,14 +42,11 @@ from vaufic_jax import controller, report, tuning
 
 
 def _setup(n: int, duration_s: float, cfg: tuning.TunerConfig, checkpoint: bool = True):
+    """n training scenes, their keys and kinds, Table I and the training loss of `cfg`."""
     scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, n)
     base = controller.make_params()
-    loss = tuning.make_loss_fn(
-        tuning.train_model(),
-        tuning.train_config(duration_s, cfg.temperature, cfg.vision, checkpoint, cfg.truncate_s),
-        cfg.loss,
-        base,
-    )
+    train = tuning.train_config(duration_s, cfg.temperature, cfg.vision, checkpoint, cfg.truncate_s)
+    loss = tuning.make_loss_fn(tuning.train_model(), train, cfg.loss, base)
     return scenes, keys, kinds, base, loss
 
 
@@ -171,6 +176,46 @@ def tuner_vs_baseline(a: argparse.Namespace) -> dict:
     return out
 
 
+def _cos(a: np.ndarray, b: np.ndarray) -> float:
+    return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+
+
+def gradient_quality(a: argparse.Namespace) -> dict:
+    cfg = tuning.TunerConfig(n_train=a.n_train, duration_s=a.duration).validate()
+    scenes, keys, kinds, base, loss = _setup(a.n_train, a.duration, cfg)
+    theta0 = tuning.from_params(base, cfg.names)
+    flat0, unflatten = tuning.flatten_theta(theta0)
+    value = jax.jit(tuning.make_value(loss))
+    f = lambda x: float(value(unflatten(x), scenes, keys)[0])  # noqa: E731
+    h, fd = a.fd_step, []
+    for i in range(flat0.size):
+        e = np.zeros_like(flat0)
+        e[i] = h
+        fd.append((f(flat0 + e) - f(flat0 - e)) / (2 * h))
+        print(f"slope {i}: {fd[-1]:.4g}", flush=True)
+    fd = np.asarray(fd)
+    out = {"config": cfg.to_json(), "kinds": list(kinds), "machine": report.machine(),
+           "fd_step_log": h, "slope": fd.tolist(), "windows": {}}  # fmt: skip
+    for w in (float(x) for x in a.gradient_quality.split(",")):
+        cfg_w = dataclasses.replace(cfg, truncate_s=w or None)
+        _, _, _, _, loss_w = _setup(a.n_train, a.duration, cfg_w)
+        vg = jax.value_and_grad(loss_w, has_aux=True)
+        per_env = jax.jit(lambda th, sc, ks: jax.lax.map(lambda sk: vg(th, *sk)[1], (sc, ks)))  # noqa: B023
+        g = per_env(theta0, scenes, keys)
+        G = np.stack([tuning.flatten_theta(jax.tree.map(lambda x: x[i], g))[0]  # noqa: B023
+                      for i in range(len(kinds))])  # fmt: skip
+        n = np.linalg.norm(G, axis=1)
+        clip = G * np.minimum(1.0, 3.0 * np.median(n) / n)[:, None]
+        res = {"env_grad_norm": n.tolist(), "env_cos": [_cos(gi, fd) for gi in G],
+               "cos": {"direction": _cos((G / n[:, None]).mean(0), fd),
+                       "clip": _cos(clip.mean(0), fd), "mean": _cos(G.mean(0), fd)},
+               "sign_agreement_direction": float(np.mean(np.sign((G / n[:, None]).mean(0))
+                                                         == np.sign(fd)))}  # fmt: skip
+        out["windows"]["full" if not w else f"{w:g}s"] = res
+        print(f"window {w or 'full'}: " + json.dumps(res), flush=True)
+    return out
+
+
 def _plot(out: dict, path: pathlib.Path) -> None:
     import matplotlib
 
@@ -215,6 +260,8 @@ def main() -> None:
     ap.add_argument("--cost-duration", type=float, default=20.0)
     ap.add_argument("--cost-checkpoint", type=int, default=1)
     ap.add_argument("--cost-extra", nargs="*", default=[], help='e.g. "grad:2:0" "grad:2:1"')
+    ap.add_argument("--gradient-quality", default="", help="windows [s], 0 = full: 0,3")
+    ap.add_argument("--fd-step", type=float, default=0.1, help="log-space step of the slope")
     ap.add_argument("--child", choices=["forward", "grad"], help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
@@ -228,7 +275,10 @@ def main() -> None:
         (a.out / "tuner_vs_baseline.json").write_text(json.dumps(out, indent=1))
         print(f"adam best {min(out['gradient']['best']):.4g}, ES best {out['es']['best'][-1]:.4g},"
               f" Table I {out['table1_loss']:.4g}")  # fmt: skip
-    if a.measure_cost or a.cost_only:
+    if a.gradient_quality:
+        gq = gradient_quality(a)
+        (a.out / "gradient_quality.json").write_text(json.dumps(gq, indent=1))
+    if a.measure_cost or (a.cost_only and not a.gradient_quality):
         cost = measure_cost(a.cost_n, a.cost_duration, a.cost_extra)
         (a.out / "cost.json").write_text(json.dumps(cost, indent=1))
         print(json.dumps({k: v for k, v in cost.items() if k != "runs"}, indent=1))

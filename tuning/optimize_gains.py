@@ -3,12 +3,13 @@
     python tuning/optimize_gains.py --out results/tuning [--steps 20] [--resume]
 
 Trains on sampled curvatures (smooth law, 1 solver iteration, checkpointed steps; see
-`vaufic_jax.tuning`), then evaluates Table I and the tuned gains on held-out curvatures with
-the exact law for 20 s. Writes DIR/checkpoint/{params.json,state.npz} after every step,
+`vaufic_jax.tuning`), then evaluates Table I and the tuned gains (the training step of
+lowest loss) on held-out curvatures with the exact law for 20 s. Writes DIR/checkpoint/{params.json,state.npz} after every step,
 DIR/summary.json, DIR/loss.png and DIR/heldout.png.
 
-Cost on a 2-core CPU (measured, see the report): one training step on 4 curvatures x 5 s is
-~1-2 min after a ~4 min compile of the gradient graph; the held-out evaluation ~2-3 min.
+Cost on a 2-core CPU (measured 2026-12-13): one training step on 4 curvatures x 12 s is
+~90 s after a ~4 min compile of the gradient graph; the held-out evaluation (8 curvatures x
+20 s, Table I and tuned) ~5 min. The default 20 steps take ~40 min in all.
 """
 
 import argparse
@@ -90,10 +91,12 @@ def main() -> None:
             "history": res.history,
         },
         "table1": tuning.params_json(controller.make_params(), cfg.names),
-        "tuned": tuning.params_json(res.params, cfg.names),
+        "tuned": tuning.params_json(res.best_params, cfg.names),  # the best training step
+        "tuned_step": res.best_step,
+        "last": tuning.params_json(res.params, cfg.names),  # after the last update
     }
     if cfg.n_heldout:
-        ho = tuning.heldout(cfg, {"table1": controller.make_params(), "tuned": res.params})
+        ho = tuning.heldout(cfg, {"table1": controller.make_params(), "tuned": res.best_params})
         summary["heldout"] = {
             "kinds": ho["kinds"],
             "compile_s": ho["compile_s"],

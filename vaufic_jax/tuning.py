@@ -37,10 +37,16 @@ What is differentiated, and how (every choice named):
   `lax.map` and not a `vmap`, because the loop's vision capture is a `lax.cond` on the step
   index, which vmap turns into a select that casts a depth frame every step (~45x slower,
   measured); unbatched, the cond stays a branch.
-- Exploding gradients: through 5 s of contact most curvatures give per-environment gradient
-  norms of 1-30, but some (a saddle, often) give 1e4-3e10 at some parameter values: the
-  contact dynamics are chaotic there. Each environment's gradient is clipped to
-  `clip_factor` (3) x the batch's median norm before averaging.
+- Chaotic gradients: through seconds of sliding contact the per-environment gradient
+  norms span 1-300 on most curvatures and 1e4-4e11 on some (often a saddle): the contact
+  dynamics are chaotic, and the local gradient is dominated by components (the z and
+  rotational stiffness) along which the loss hardly changes over a 10 % step. So the batch
+  gradient is the mean of the environments' unit gradients (`aggregate="direction"`): each
+  curvature votes with a direction, none sets the step alone, and adam, which drops the
+  scale anyway, follows the vote. Measured (`benchmark_tuner.py --gradient-quality`): the
+  cosine between the batch gradient and the loss's slope over a +-10 % step is higher
+  with this vote than with the plain or the median-clipped mean, and truncating backprop
+  (`truncate_s`) does not raise it, so the full horizon is the default.
 - Float32: the tuner's float32 gradient agrees with the float64 gradient to ~0.2 %, and the
   float64 gradient with float64 central differences to ~1e-6 (0.2 s in contact; tests).
   The float32 loss itself is rough: it jumps by ~0.5 % between parameters 3e-3 apart in
@@ -599,11 +605,17 @@ def _json_default(o: Any) -> Any:
 
 @dataclasses.dataclass
 class TuneResult:
+    """theta, params: after the last update; best_*: the evaluated step of lowest training
+    loss (the contact dynamics make the loss jump between steps, e.g. when a parameter
+    change skips the start's re-alignment, so the last step need not be the best)."""
+
     theta: Theta
     params: ControllerParams
     history: list[dict[str, Any]]  # per step: loss, terms, grad norm, wall time
     compile_s: float
     resumed_from: int
+    best_step: int
+    best_params: ControllerParams
 
 
 def tune(
@@ -652,7 +664,7 @@ def tune(
 
     t0 = time.perf_counter()
     compiled = value_and_grad
-    if hasattr(value_and_grad, "lower"):  # jitted, not yet compiled
+    if hasattr(value_and_grad, "lower") and step0 < cfg.steps:  # jitted, not yet compiled
         compiled = value_and_grad.lower(theta, scenes, keys).compile()
     compile_s = time.perf_counter() - t0
 
@@ -687,7 +699,13 @@ def tune(
             bar.update(1)
     if bar is not None:
         bar.close()
-    return TuneResult(theta, to_params(theta, base), history, compile_s, step0)
+    ok = [h for h in history if np.isfinite(h["loss"]) and h["n_ok"] == len(keys)]
+    best = min(ok or history, key=lambda h: h["loss"]) if history else None
+    best_params = controller.make_params(**best["params"]) if best else to_params(theta, base)
+    return TuneResult(
+        theta, to_params(theta, base), history, compile_s, step0,
+        best["step"] if best else step0, best_params,
+    )  # fmt: skip
 
 
 # ----------------------------------------------------------------------------------------------
