@@ -43,10 +43,13 @@ What is differentiated, and how (every choice named):
   rotational stiffness) along which the loss hardly changes over a 10 % step. So the batch
   gradient is the mean of the environments' unit gradients (`aggregate="direction"`): each
   curvature votes with a direction, none sets the step alone, and adam, which drops the
-  scale anyway, follows the vote. Measured (`benchmark_tuner.py --gradient-quality`): the
-  cosine between the batch gradient and the loss's slope over a +-10 % step is higher
-  with this vote than with the plain or the median-clipped mean, and truncating backprop
-  (`truncate_s`) does not raise it, so the full horizon is the default.
+  scale anyway, follows the vote. Measured (`benchmark_tuner.py --gradient-quality 0,3`,
+  4 curvatures x 12 s at Table I): the cosine between the batch gradient and the loss's
+  slope over +-10 % steps is 0.42 with this vote, 0.32 with the plain mean and 0.02 with
+  the median-clipped mean; truncating backprop to 3 s windows (`truncate_s`) gives 0.32,
+  0.31 and 0.04, so the full horizon is the default. Since the loss also jumps between
+  steps (measured: one curvature's alignment term 5 -> 128 deg^2 from one step to the
+  next), `tune` keeps the step of lowest loss (`TuneResult.best_params`).
 - Float32: the tuner's float32 gradient agrees with the float64 gradient to ~0.2 %, and the
   float64 gradient with float64 central differences to ~1e-6 (0.2 s in contact; tests).
   The float32 loss itself is rough: it jumps by ~0.5 % between parameters 3e-3 apart in
@@ -606,8 +609,8 @@ def _json_default(o: Any) -> Any:
 @dataclasses.dataclass
 class TuneResult:
     """theta, params: after the last update; best_*: the evaluated step of lowest training
-    loss (the contact dynamics make the loss jump between steps, e.g. when a parameter
-    change skips the start's re-alignment, so the last step need not be the best)."""
+    loss (the contact dynamics make the loss jump between steps, so the last step need not
+    be the best)."""
 
     theta: Theta
     params: ControllerParams
