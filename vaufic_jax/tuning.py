@@ -26,12 +26,13 @@ What is differentiated, and how (every choice named):
   the contact transient, the ramp and 4 s of wiping at full stiffness.
 - Memory: `LoopConfig(checkpoint=True)`, a `jax.checkpoint` around every 1 kHz step, so
   reverse mode stores one loop carry per step and recomputes the step's intermediates.
-  Full horizon rather than truncated backpropagation, because the gains act through slow
-  state: cutting the whole carry every 0.5 s zeroes d/dC_m and d/dalpha (they act through
-  rho_align), and cutting only the physics state changed the 5 s gradient by 2-5x per
-  component (measured on one curvature). Measured cost (`benchmark_tuner.py
-  --measure-cost`, 2-core CPU): one value_and_grad of the full 20 s on 8 curvatures 281 s
-  vs 36 s forward (7.9x), 1.44 GB RSS high-water (compile included).
+  Full horizon by default rather than truncated backpropagation (`truncate_s`, available),
+  because the gains act through slow state: cutting the whole carry every 0.5 s zeroes
+  d/dC_m and d/dalpha (they act through rho_align), and 3 s windows do not align the
+  gradient better with the loss's slope (below). Measured cost (`benchmark_tuner.py
+  --cost-only --measure-cost`, 2-core CPU, 2026-12-13): one value_and_grad of the full
+  20 s on 8 curvatures 289 s vs 42 s forward (6.9x), 1.42 GB RSS high-water (compile
+  included).
 - Batch: each environment's gradient is taken separately inside `lax.map` (a scan over the
   environments) and averaged, so memory is one environment's tape and not the batch's. A
   `lax.map` and not a `vmap`, because the loop's vision capture is a `lax.cond` on the step
