@@ -217,10 +217,7 @@ def gradient_quality(a: argparse.Namespace) -> dict:
 
 
 def _plot(out: dict, path: pathlib.Path) -> None:
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from vaufic_jax.plots import plt, save_figure
 
     g, e = out["gradient"], out["es"]
     fig, ax = plt.subplots(figsize=(7, 4))
@@ -240,8 +237,7 @@ def _plot(out: dict, path: pathlib.Path) -> None:
     ax.legend(fontsize=8)
     ax.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def main() -> None:

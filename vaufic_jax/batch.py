@@ -683,10 +683,7 @@ DIST_PLOTS = {
 def plot_distributions(rows: list[dict[str, Any]], out_dir: pathlib.Path) -> list[pathlib.Path]:
     """dist_*.png: histograms of force MAE, motion MAE (x, y, z), alignment error, contact
     loss over the envs that ran and did not fail, and success rate by surface kind."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from vaufic_jax.plots import plt, save_figure
 
     good = [r for r in rows if not r["setup_failed"] and not r.get("failed", True)]
     paths = []
@@ -704,8 +701,7 @@ def plot_distributions(rows: list[dict[str, Any]], out_dir: pathlib.Path) -> lis
         if len(cols) > 1:
             ax.legend(fontsize=8)
         p = out_dir / f"dist_{name}.png"
-        fig.savefig(p, dpi=120)
-        plt.close(fig)
+        save_figure(fig, p)
         paths.append(p)
     fig, ax = plt.subplots(figsize=(7, 3.2), constrained_layout=True)
     ks = [k for k in KINDS if any(r["kind"] == k for r in rows)]
@@ -718,8 +714,7 @@ def plot_distributions(rows: list[dict[str, Any]], out_dir: pathlib.Path) -> lis
     ax.set_ylim(0, 1.05)
     ax.set_ylabel("success rate")
     p = out_dir / "dist_success_by_kind.png"
-    fig.savefig(p, dpi=120)
-    plt.close(fig)
+    save_figure(fig, p)
     paths.append(p)
     return paths
 

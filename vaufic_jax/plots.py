@@ -1,4 +1,5 @@
-"""Figures of the paper's experiment (Figs. 2 and 3) from a `Trajectory` (matplotlib, Agg)."""
+"""Figures of the paper's experiment (Figs. 2 and 3) from a `Trajectory`, and the figure saver
+every module and script uses (matplotlib, Agg)."""
 
 from __future__ import annotations
 
@@ -13,6 +14,12 @@ import numpy as np
 
 from vaufic_jax.controller import ControllerParams
 from vaufic_jax.scenes import grid, surfaces
+
+
+def save_figure(fig, path: pathlib.Path, dpi: int = 120) -> None:
+    """Write `fig` to `path` and close it (the figures of every module and script)."""
+    fig.savefig(path, dpi=dpi)
+    plt.close(fig)
 
 
 def _np(traj) -> dict[str, np.ndarray]:
@@ -38,8 +45,7 @@ def plot_yz(traj, surface: surfaces.Surface, path: pathlib.Path, title: str = ""
     ax.set_ylabel("z [mm]")
     ax.set_title(title or "Visuo-tactile exploration: y-z trajectory vs surface model")
     ax.legend(loc="upper left", fontsize=8)
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
+    save_figure(fig, path, dpi=150)
 
 
 def plot_panels(traj, params: ControllerParams, path: pathlib.Path, title: str = "") -> None:
@@ -81,5 +87,4 @@ def plot_panels(traj, params: ControllerParams, path: pathlib.Path, title: str =
         ax.text(0.005, 0.92, f"{tag})", transform=ax.transAxes, fontsize=9, va="top")
     if title:
         fig.suptitle(title)
-    fig.savefig(path, dpi=150)
-    plt.close(fig)
+    save_figure(fig, path, dpi=150)

@@ -874,10 +874,7 @@ HELDOUT_METRICS = (
 def plot_loss(history: list[dict[str, Any]], cfg: LossConfig, path: pathlib.Path) -> None:
     """The training loss per step (left) and each weighted term relative to step 0 (right;
     terms below 1e-6 of the total are left out)."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from vaufic_jax.plots import plt, save_figure
 
     steps = [h["step"] for h in history]
     total = np.array([h["loss"] for h in history])
@@ -896,8 +893,7 @@ def plot_loss(history: list[dict[str, Any]], cfg: LossConfig, path: pathlib.Path
     ax2.legend(fontsize=8)
     ax2.grid(alpha=0.3)
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
 
 
 def paired(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
@@ -916,10 +912,7 @@ def plot_heldout(
     result: dict[str, Any], names: Sequence[str], path: pathlib.Path, duration_s: float = 20.0
 ) -> None:
     """Per-environment held-out metrics of each candidate (points) with mean +- std."""
-    import matplotlib
-
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    from vaufic_jax.plots import plt, save_figure
 
     n = len(HELDOUT_METRICS)
     cols = 3
@@ -941,5 +934,4 @@ def plot_heldout(
         "(points: environments; square: mean +- std)"
     )
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path)
