@@ -23,6 +23,8 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from vaufic_jax import so3
+from vaufic_jax._pytree import pytree_dataclass
 from vaufic_jax.scenes import grid
 
 _MJCF_DIR = pathlib.Path(str(importlib.resources.files("vaufic_jax.scenes") / "mjcf"))
@@ -314,3 +316,138 @@ def ee_kinematics_mjx(
     A = 0.5 * (A + A.T) + lambda_eps * jnp.eye(6)
     Lambda = jax.scipy.linalg.cho_solve(jax.scipy.linalg.cho_factor(A), jnp.eye(6))
     return p, R, J, 0.5 * (Lambda + Lambda.T)
+
+
+# ---------------------------------------------------------------------------------------------
+# Batched IK on the MJX kinematics
+
+
+# The fixed restart offsets of `solve_ik` (np.random.default_rng(0), four draws of 7), so that
+# both solvers try the same starts in the same order.
+IK_RESTART_OFFSETS_RAD = np.random.default_rng(0).uniform(-0.5, 0.5, (4, N_JOINTS))
+_IK_MARGIN_RAD = 1e-3  # as solve_ik: q stays this far inside the joint limits
+# Iterations of solve_ik_mjx from one start (measured: solve_ik needs 9-16 from Q_READY).
+IK_ITERATIONS = 60
+
+
+@pytree_dataclass
+class IkResult:
+    """The outcome of `solve_ik_mjx` for one target (batch axes in front under vmap).
+
+    q: (7,) rad, inside the joint limits minus 1e-3 rad; pos_err_m: |p_d - p| (m) and
+    rot_err_rad: |rotvec(R_d R^T)| (rad) at q; converged: both below their tolerances;
+    start: which start reached it (0: q_init, k: q_init + IK_RESTART_OFFSETS_RAD[k - 1]).
+    """
+
+    q: jax.Array
+    pos_err_m: jax.Array
+    rot_err_rad: jax.Array
+    converged: jax.Array
+    start: jax.Array
+
+
+def _ee_residual(m: mjx.Model, ids: RobotIds, q: jax.Array, p_d: jax.Array, R_d: jax.Array):
+    """(data after kinematics and com_pos at q, 6-D error [p_d - p; rotvec(R_d R^T)])."""
+    d = mjx.make_data(m)
+    d = d.replace(qpos=d.qpos.at[:N_JOINTS].set(q))
+    d = mjx.com_pos(m, mjx.kinematics(m, d))
+    p = d.site_xpos[ids.ee_site]
+    R = d.site_xmat[ids.ee_site].reshape(3, 3)
+    return d, jnp.concatenate([p_d - p, so3.log(R_d @ R.T)])
+
+
+def solve_ik_mjx(
+    m: mjx.Model,
+    p_0_ee: jax.Array,
+    R_0_ee: jax.Array,
+    q_init: jax.Array,
+    *,
+    iterations: int = IK_ITERATIONS,
+    damping: float = 1e-3,
+    step_max_rad: float = 0.2,
+    pos_tol_m: float = 1e-4,
+    rot_tol_rad: float = 1e-3,
+) -> IkResult:
+    """`solve_ik`'s damped least squares from one start, on the MJX kinematics (jittable,
+    vmappable; one target, batch with `jax.vmap` or use `solve_ik_mjx_batch`).
+
+    The same iteration as the C solver: dq = J^T (J J^T + damping^2 I)^-1 e on the 6-D error
+    e = [p_d - p; rotvec(R_d R^T)] (base frame), steps capped at step_max_rad (largest joint),
+    q projected into the joint limits minus 1e-3 rad after each step. It runs a fixed number
+    of iterations (no early stop: below the tolerances q goes on converging, to float32
+    resolution, about 1e-6 m) and reports `converged` (pos_err_m < pos_tol_m and rot_err_rad <
+    rot_tol_rad at the final q) instead of raising.
+    """
+    ids = robot_ids(m)
+    lo = jnp.asarray(JOINT_POS_LIMITS_RAD[:, 0] + _IK_MARGIN_RAD, jnp.float32)
+    hi = jnp.asarray(JOINT_POS_LIMITS_RAD[:, 1] - _IK_MARGIN_RAD, jnp.float32)
+    p_d = jnp.asarray(p_0_ee, jnp.float32)
+    R_d = jnp.asarray(R_0_ee, jnp.float32)
+    eye6 = jnp.eye(6, dtype=jnp.float32)
+
+    def iterate(i, carry):
+        q, _ = carry
+        d, e = _ee_residual(m, ids, q, p_d, R_d)
+        jacp, jacr = mjx.jac(m, d, d.site_xpos[ids.ee_site], ids.ee_body)  # (nv, 3) each
+        J = jnp.concatenate([jacp.T, jacr.T], axis=0)[:, :N_JOINTS]  # (6, 7)
+        dq = J.T @ jnp.linalg.solve(J @ J.T + damping**2 * eye6, e)
+        step = jnp.max(jnp.abs(dq))
+        dq = dq * jnp.minimum(1.0, step_max_rad / jnp.maximum(step, 1e-30))
+        # The last pass only evaluates the error at the final q (one kinematics in the program).
+        return jnp.where(i < iterations, jnp.clip(q + dq, lo, hi), q), e
+
+    q0 = jnp.clip(jnp.asarray(q_init, jnp.float32), lo, hi)
+    q, e = jax.lax.fori_loop(0, iterations + 1, iterate, (q0, jnp.zeros(6, jnp.float32)))
+    ep, er = jnp.linalg.norm(e[:3]), jnp.linalg.norm(e[3:])
+    ok = (ep < pos_tol_m) & (er < rot_tol_rad)
+    return IkResult(q=q, pos_err_m=ep, rot_err_rad=er, converged=ok,
+                    start=jnp.zeros((), jnp.int32))  # fmt: skip
+
+
+def _bcast(flag: jax.Array, like: jax.Array) -> jax.Array:
+    return flag.reshape(flag.shape + (1,) * (like.ndim - flag.ndim))
+
+
+def solve_ik_mjx_batch(
+    m: mjx.Model,
+    p_0_ee: jax.Array,
+    R_0_ee: jax.Array,
+    q_init: jax.Array,
+    *,
+    restarts: int = 4,
+    **kwargs,
+) -> IkResult:
+    """`solve_ik_mjx` for n targets p_0_ee (n, 3), R_0_ee (n, 3, 3) from q_init (7,), with
+    `solve_ik`'s restarts: where the first start has not converged, the starts
+    q_init + IK_RESTART_OFFSETS_RAD[k] are tried in order and the first that converges is
+    kept (else the start with the smallest pos + rot error, flagged not converged). The
+    restarts run (for the whole batch, inside a `lax.cond`) only when a target needs them.
+    Each target's result depends on its own target alone. kwargs go to `solve_ik_mjx`.
+    """
+    if not 0 <= restarts <= len(IK_RESTART_OFFSETS_RAD):
+        raise RobotInputError(
+            f"restarts must be in [0, {len(IK_RESTART_OFFSETS_RAD)}], got {restarts}"
+        )
+    q_init = jnp.asarray(q_init, jnp.float32)
+    solve = jax.vmap(lambda p, R, q0: solve_ik_mjx(m, p, R, q0, **kwargs), in_axes=(0, 0, None))
+    offsets = np.concatenate([np.zeros((1, N_JOINTS)), IK_RESTART_OFFSETS_RAD[:restarts]])
+
+    def try_start(best: IkResult, k: jax.Array) -> tuple[IkResult, None]:
+        def solve_k(best: IkResult) -> IkResult:
+            r = solve(p_0_ee, R_0_ee, q_init + jnp.asarray(offsets, jnp.float32)[k])
+            r = r.replace(start=jnp.full_like(r.start, k))
+            # Keep the first start that converged; until one has, the smallest error.
+            better = r.pos_err_m + r.rot_err_rad < best.pos_err_m + best.rot_err_rad
+            take = ~best.converged & (r.converged | better)
+            return jax.tree.map(lambda a, b: jnp.where(_bcast(take, a), a, b), r, best)
+
+        # A start runs (for the whole batch) only while some target has not converged.
+        return jax.lax.cond(jnp.all(best.converged), lambda b: b, solve_k, best), None
+
+    n = jnp.shape(p_0_ee)[0]
+    none = IkResult(
+        q=jnp.zeros((n, N_JOINTS), jnp.float32), pos_err_m=jnp.full(n, jnp.inf),
+        rot_err_rad=jnp.full(n, jnp.inf), converged=jnp.zeros(n, bool),
+        start=jnp.zeros(n, jnp.int32),
+    )  # fmt: skip
+    return jax.lax.scan(try_start, none, jnp.arange(1 + restarts))[0]
