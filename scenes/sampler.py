@@ -13,11 +13,14 @@ not depend on n (the first m of n samples equal `sample_surfaces(key, m)`).
 import math
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from .grid import ELEVATION_M
 from .surfaces import (
+    _DEFAULTS,
     DEFAULT_LIMITS,
+    FIELDS,
     InvalidSurfaceError,
     Surface,
     SurfaceLimits,
@@ -192,3 +195,223 @@ def sample_surfaces(
         names.append(kind)
     batch = stack(out)
     return (batch, tuple(names)) if return_kinds else batch
+
+
+# ----------------------------------------------------------------------------------------------
+# The batched sampler: the same kinds, ranges and limits in JAX, for a whole batch at once.
+#
+# Its random stream is JAX's, not numpy's: for the same key it draws other surfaces than
+# `sample_surfaces` (same distributions, tested). Each environment has its own key (its
+# surfaces depend on that key alone); rejection is vectorised: attempt a of every environment
+# draws from fold_in(fold_in(key, 1), a), and each keeps its first valid attempt. The loop over
+# attempts stops when every environment of the batch has one (or after max_attempts, leaving
+# the last draw flagged invalid), so a result never depends on the rest of the batch.
+
+MAX_ATTEMPTS_BATCHED = 32  # lowest acceptance (cylinders, saddles) ~0.35: 0.65^32 = 1e-6 missed
+_N_U = 8  # uniforms per component draw
+_FIELD_INDEX = {name: i for i, name in enumerate(FIELDS)}
+_DEFAULT_VECTOR = np.asarray([_DEFAULTS[f] for f in FIELDS], np.float32)
+# The fields each smooth component of "mixed" sets (disjoint across components).
+_OWNED = {
+    "sinusoid_x": ("sin_x_",),
+    "sinusoid_y": ("sin_y_",),
+    "cylinder": ("cyl_",),
+    "bump": ("bump_",),
+    "saddle": ("saddle_",),
+    "tilted_plane": ("tilt_",),
+}
+
+
+def _lerp(u: jax.Array, lo_hi: tuple[float, float] | tuple[jax.Array, jax.Array]) -> jax.Array:
+    return lo_hi[0] + u * (lo_hi[1] - lo_hi[0])
+
+
+def _centre_jax(u0: jax.Array, u1: jax.Array, limits: SurfaceLimits) -> tuple[jax.Array, jax.Array]:
+    bx, by = limits.feature_half_x_m, limits.feature_half_y_m
+    return _lerp(u0, (-bx, bx)), _lerp(u1, (-by, by))
+
+
+def _shape_fields_jax(
+    kind: str, u: jax.Array, limits: SurfaceLimits, scale: float = 1.0
+) -> dict[str, jax.Array]:
+    """`_shape_fields` of one kind from the uniforms u (_N_U,) in [0, 1) (same ranges)."""
+    if kind == "flat":
+        return {}
+    if kind in ("sinusoid_x", "sinusoid_y"):
+        a = kind[-1]
+        return {
+            f"sin_{a}_amp_m": scale * _lerp(u[0], SIN_AMP_M),
+            f"sin_{a}_wavelength_m": _lerp(u[1], SIN_WAVELENGTH_M),
+            f"sin_{a}_phase_rad": 2 * math.pi * u[2],
+        }
+    if kind in ("cylinder", "cylinder_convex", "cylinder_concave"):
+        convex = {"cylinder": u[5] < 0.5, "cylinder_convex": True, "cylinder_concave": False}[kind]
+        radius = _lerp(u[0], CYL_RADIUS_M) / scale
+        s = limits.max_slope
+        w_max = jnp.minimum(CYL_HALF_WIDTH_M[1], radius * s / math.sqrt(1 + s**2))
+        x, y = _centre_jax(u[2], u[3], limits)
+        return {
+            "cyl_kappa_1pm": jnp.where(convex, -1.0, 1.0) / radius,
+            "cyl_axis_angle_rad": math.pi * u[1],
+            "cyl_x_m": x,
+            "cyl_y_m": y,
+            "cyl_half_width_m": _lerp(u[4], (jnp.minimum(CYL_HALF_WIDTH_M[0], w_max), w_max)),
+        }
+    if kind in ("bump", "dip"):
+        sign = 1.0 if kind == "bump" else -1.0
+        if scale != 1.0:
+            sign = jnp.where(u[5] < 0.5, 1.0, -1.0)
+        x, y = _centre_jax(u[2], u[3], limits)
+        return {
+            "bump_amp_m": sign * scale * _lerp(u[0], BUMP_AMP_M),
+            "bump_sigma_m": _lerp(u[1], BUMP_SIGMA_M),
+            "bump_x_m": x,
+            "bump_y_m": y,
+        }
+    if kind == "saddle":
+        x, y = _centre_jax(u[2], u[3], limits)
+        sign = jnp.where(u[5] < 0.5, 1.0, -1.0)
+        return {
+            "saddle_coef_1pm": sign * scale * _lerp(u[0], SADDLE_COEF_1PM),
+            "saddle_x_m": x,
+            "saddle_y_m": y,
+        }
+    if kind == "tilted_plane":
+        return {
+            "tilt_dhdx": scale * _lerp(u[0], TILT_DHDX),
+            "tilt_dhdy": scale * _lerp(u[1], TILT_DHDY),
+        }
+    if kind == "step":
+        angle = 2 * math.pi * u[0]
+        box = jnp.asarray([limits.feature_half_x_m, limits.feature_half_y_m], jnp.float32)
+        dirn = jnp.stack([jnp.cos(angle), jnp.sin(angle)])
+        pos_max = jnp.min(box / jnp.maximum(jnp.abs(dirn), 1e-9))
+        return {
+            "step_height_m": _lerp(u[1], STEP_HEIGHT_M),
+            "step_pos_m": _lerp(u[2], (-pos_max, pos_max)),
+            "step_angle_rad": angle,
+            "step_width_m": _lerp(u[3], STEP_WIDTH_M),
+        }
+    raise InvalidSurfaceError(f"unknown surface kind {kind!r}; known: {KINDS}")
+
+
+def _vector(fields: dict[str, jax.Array]) -> jax.Array:
+    """The fields as one (len(FIELDS),) vector, defaults where not given."""
+    v = jnp.asarray(_DEFAULT_VECTOR)
+    for name, x in fields.items():
+        v = v.at[_FIELD_INDEX[name]].set(x)
+    return v
+
+
+def _mixed_vector(u1: jax.Array, u2: jax.Array, pick: jax.Array, limits: SurfaceLimits):
+    """Two distinct smooth components at scale 0.6 (as `_shape_fields("mixed")`)."""
+    n = len(_SMOOTH_COMPONENTS)
+    first = jnp.minimum((pick[0] * n).astype(jnp.int32), n - 1)
+    second = (first + 1 + jnp.minimum((pick[1] * (n - 1)).astype(jnp.int32), n - 2)) % n
+    v = jnp.asarray(_DEFAULT_VECTOR)
+    for c, name in enumerate(_SMOOTH_COMPONENTS):
+        owned = np.asarray([f.startswith(_OWNED[name]) for f in FIELDS])
+        for which, u in ((first, u1), (second, u2)):
+            vc = _vector(_shape_fields_jax(name, u, limits, scale=0.6))
+            v = jnp.where(owned & (which == c), vc, v)
+    return v
+
+
+def _surface(v: jax.Array) -> Surface:
+    return Surface(**{name: v[i] for i, name in enumerate(FIELDS)})
+
+
+def parameters_ok(s: Surface, limits: SurfaceLimits = DEFAULT_LIMITS) -> jax.Array:
+    """`surfaces.check_parameters` as a jittable boolean (one surface; vmap for a batch)."""
+    f = {name: getattr(s, name) for name in FIELDS}
+    ok = jnp.all(jnp.stack([jnp.isfinite(v) for v in f.values()]))
+    ok &= (f["sin_x_wavelength_m"] > 0) & (f["sin_y_wavelength_m"] > 0) & (f["bump_sigma_m"] > 0)
+    ok &= (f["cyl_half_width_m"] >= 0) & (f["step_width_m"] >= limits.min_step_width_m)
+    ok &= jnp.abs(f["cyl_kappa_1pm"] * f["cyl_half_width_m"]) < 1
+    ok &= jnp.abs(f["cyl_kappa_1pm"]) <= 1 / limits.min_radius_m
+    ok &= jnp.abs(f["step_height_m"]) <= ELEVATION_M
+    bx, by = limits.feature_half_x_m, limits.feature_half_y_m
+    angle = f["step_angle_rad"]
+    features = (
+        (f["cyl_kappa_1pm"], f["cyl_x_m"], f["cyl_y_m"]),
+        (f["bump_amp_m"], f["bump_x_m"], f["bump_y_m"]),
+        (f["saddle_coef_1pm"], f["saddle_x_m"], f["saddle_y_m"]),
+        (f["step_height_m"], f["step_pos_m"] * jnp.cos(angle), f["step_pos_m"] * jnp.sin(angle)),
+    )
+    for amp, x, y in features:
+        ok &= (amp == 0) | ((jnp.abs(x) <= bx) & (jnp.abs(y) <= by))
+    return ok
+
+
+def _attempt(key: jax.Array, kind: jax.Array, kinds: tuple[str, ...], limits: SurfaceLimits):
+    """One draw for one environment: (surface vector with its offset, valid) (`_try_sample`)."""
+    u = jax.random.uniform(key, (3, _N_U), jnp.float32)
+    table = []
+    for k in kinds:
+        if k == "mixed":
+            table.append(_mixed_vector(u[0], u[1], u[2, 1:3], limits))
+        else:
+            table.append(_vector(_shape_fields_jax(k, u[0], limits)))
+    v0 = jnp.stack(table)[kind]
+    s0 = _surface(v0)
+    st = grid_stats(s0)
+    room = ELEVATION_M - 2 * MARGIN_M - (st.h_max - st.h_min)
+    offset = MARGIN_M - st.h_min + u[2, 0] * jnp.maximum(room, 0.0)
+    tol = limits.height_tol_m
+    valid = (room >= 0) & parameters_ok(s0, limits)
+    valid &= (st.h_min + offset >= -tol) & (st.h_max + offset <= ELEVATION_M + tol)
+    valid &= st.max_slope <= limits.max_slope
+    valid &= st.max_abs_curvature <= 1 / limits.min_radius_m
+    v = v0.at[_FIELD_INDEX["offset_m"]].add(offset)
+    return v, valid
+
+
+def sample_surfaces_batched(
+    keys: jax.Array,
+    *,
+    kinds: tuple[str, ...] | list[str] | None = None,
+    limits: SurfaceLimits = DEFAULT_LIMITS,
+    max_attempts: int = MAX_ATTEMPTS_BATCHED,
+) -> tuple[Surface, jax.Array, jax.Array, jax.Array]:
+    """One random surface per key, batched in JAX (jittable; see the comment above).
+
+    keys: (n, 2) uint32, one per environment. Returns (surfaces with fields (n,), kind (n,)
+    int32 index into `kinds`, valid (n,) bool, attempts (n,) int32: the attempt that gave it,
+    1-based). The kind is drawn from fold_in(key, 0), uniformly among `kinds` (default
+    `KINDS`); the shape parameters and the offset as in `sample_surfaces`, validated against
+    `limits` on the validation grid (`grid_stats`) and `parameters_ok`, in JAX. valid False:
+    no attempt of max_attempts passed (the row keeps the last draw; flag it).
+    """
+    kinds = KINDS if kinds is None else tuple(kinds)
+    if not kinds or any(k not in KINDS for k in kinds):
+        raise InvalidSurfaceError(f"kinds must be a non-empty subset of {KINDS}, got {kinds}")
+    if isinstance(max_attempts, bool) or not isinstance(max_attempts, int) or max_attempts < 1:
+        raise InvalidSurfaceError(f"max_attempts must be an int >= 1, got {max_attempts!r}")
+    keys = jnp.asarray(keys)
+    n = keys.shape[0]
+    kind = jax.vmap(lambda k: jax.random.randint(jax.random.fold_in(k, 0), (), 0, len(kinds)))(
+        keys
+    ).astype(jnp.int32)
+    attempt_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
+    draw = jax.vmap(lambda k, c: _attempt(k, c, kinds, limits))
+
+    def cond(c):
+        a, found, _, _ = c
+        return (a < max_attempts) & ~jnp.all(found)
+
+    def body(c):
+        a, found, v, used = c
+        v_new, ok = draw(jax.vmap(lambda k: jax.random.fold_in(k, a))(attempt_keys), kind)
+        take = ~found
+        v = jnp.where(take[:, None], v_new, v)
+        used = jnp.where(take, a + 1, used)
+        return a + 1, found | ok, v, used
+
+    init = (
+        jnp.zeros((), jnp.int32),
+        jnp.zeros(n, bool),
+        jnp.broadcast_to(jnp.asarray(_DEFAULT_VECTOR), (n, len(FIELDS))),
+        jnp.zeros(n, jnp.int32),
+    )
+    _, found, v, used = jax.lax.while_loop(cond, body, init)
+    return jax.vmap(_surface)(v), kind, found, used
