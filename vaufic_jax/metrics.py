@@ -1,4 +1,6 @@
-"""The paper's performance metrics (Sec. III-C) from a `Trajectory` (numpy, host side).
+"""The paper's performance metrics (Sec. III-C) from a `Trajectory`: numpy on the host
+(`trajectory_metrics`, nested dict) and JAX on the device (`trajectory_metrics_jax`, the flat
+names `METRIC_NAMES` that the batch rows and the tuner use), plus the tanks' ledger.
 
 Motion: desired vs actual ee position in the base frame (paper Fig. 3b), MAE and RMSE per
 axis. Force: the measured force along ee z (the robot's own estimate, as on the Panda) vs
@@ -9,6 +11,7 @@ reports them, and also over the samples in contact. Alignment: angle between the
 
 from typing import Any
 
+import jax.numpy as jnp
 import numpy as np
 
 PAPER: dict[str, Any] = {
@@ -92,3 +95,203 @@ def trajectory_metrics(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
         "torque_peak_nm": np.abs(tr["tau_nm"]).max(axis=0).tolist(),
         "failed": bool(tr["failed"]),
     }
+
+
+# ----------------------------------------------------------------------------------------------
+# One set of flat metric names, and the same metrics computed on the device
+#
+# `flat_metrics` names the values of `trajectory_metrics` the way the tuner does
+# (`alignment_mean_deg`, `motion_mae_x_mm`, `tank_impedance_min_j`, ...): one scalar per name,
+# None -> nan. `trajectory_metrics_jax` computes the same scalars from one environment's
+# `Trajectory` in JAX (jittable, vmap for a batch), so a batch brings back (n,) arrays only.
+
+AXES = ("x", "y", "z")
+# The flat names, in order (units last; "_in_contact", "_after_align" before the axis).
+METRIC_NAMES: tuple[str, ...] = (
+    *(f"motion_mae_{a}_mm" for a in AXES),
+    *(f"motion_rmse_{a}_mm" for a in AXES),
+    *(f"motion_mae_in_contact_{a}_mm" for a in AXES),
+    *(f"motion_rmse_in_contact_{a}_mm" for a in AXES),
+    "rho_align_full_at_s",
+    *(f"motion_mae_after_align_{a}_mm" for a in AXES),
+    *(f"motion_rmse_after_align_{a}_mm" for a in AXES),
+    "force_mae_n",
+    "force_rmse_n",
+    "force_mae_in_contact_n",
+    "force_rmse_in_contact_n",
+    "force_true_mae_n",
+    "force_true_rmse_n",
+    "observer_error_rms_n",
+    "lateral_force_max_n",
+    "tank_impedance_min_j",
+    "tank_impedance_max_j",
+    "tank_force_min_j",
+    "tank_force_max_j",
+    "duration_s",
+    "first_contact_s",
+    "contact_loss_fraction",
+    "alignment_mean_deg",
+    "alignment_max_deg",
+    "rho_align_min",
+    "rho_align_max",
+    *(f"torque_peak_j{i + 1}_nm" for i in range(7)),
+)
+
+
+def flat_metrics(m: dict[str, Any]) -> dict[str, float]:
+    """`trajectory_metrics`' dict as {METRIC_NAMES: float} (None -> nan), plus "failed"."""
+    f = lambda v: float("nan") if v is None else float(v)  # noqa: E731
+    out: dict[str, float] = {}
+    for i, a in enumerate(AXES):
+        for stat in ("mae", "rmse"):
+            out[f"motion_{stat}_{a}_mm"] = f(m[f"motion_{stat}_mm"][i])
+            out[f"motion_{stat}_in_contact_{a}_mm"] = f(m[f"motion_{stat}_in_contact_mm"][i])
+            out[f"motion_{stat}_after_align_{a}_mm"] = f(m[f"motion_{stat}_after_align_mm"][i])
+    for name in (
+        "rho_align_full_at_s", "force_mae_n", "force_rmse_n", "force_mae_in_contact_n",
+        "force_rmse_in_contact_n", "force_true_mae_n", "force_true_rmse_n",
+        "observer_error_rms_n", "lateral_force_max_n", "duration_s", "first_contact_s",
+        "contact_loss_fraction",
+    ):  # fmt: skip
+        out[name] = f(m[name])
+    for tank in ("impedance", "force"):
+        out[f"tank_{tank}_min_j"] = f(m[f"tank_{tank}_j"]["min"])
+        out[f"tank_{tank}_max_j"] = f(m[f"tank_{tank}_j"]["max"])
+    out["alignment_mean_deg"] = f(m["alignment_error_deg"]["mean"])
+    out["alignment_max_deg"] = f(m["alignment_error_deg"]["max"])
+    out["rho_align_min"] = f(m["rho_align"]["min"])
+    out["rho_align_max"] = f(m["rho_align"]["max"])
+    for i, v in enumerate(m["torque_peak_nm"]):
+        out[f"torque_peak_j{i + 1}_nm"] = f(v)
+    out = {k: out[k] for k in METRIC_NAMES}
+    out["failed"] = bool(m["failed"])
+    return out
+
+
+def _masked_mae_rmse(e, mask):
+    """(MAE, RMSE) over the rows where mask (n,) is set, per trailing column; nan if none."""
+    w = mask.reshape(mask.shape + (1,) * (e.ndim - 1))
+    cnt = jnp.sum(mask)
+    ez = jnp.where(w, e, 0.0)
+    safe = jnp.maximum(cnt, 1)
+    mae = jnp.where(cnt > 0, jnp.sum(jnp.abs(ez), axis=0) / safe, jnp.nan)
+    rmse = jnp.where(cnt > 0, jnp.sqrt(jnp.sum(ez**2, axis=0) / safe), jnp.nan)
+    return mae, rmse
+
+
+def _max(x, axis=None):
+    """max that propagates NaN as numpy's does (XLA:CPU's batched float32 max can drop it)."""
+    return jnp.where(jnp.any(jnp.isnan(x), axis=axis), jnp.nan, jnp.max(x, axis=axis))
+
+
+def _min(x, axis=None):
+    return jnp.where(jnp.any(jnp.isnan(x), axis=axis), jnp.nan, jnp.min(x, axis=axis))
+
+
+def trajectory_metrics_jax(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
+    """`flat_metrics(trajectory_metrics(traj))` in JAX for one environment's `Trajectory`
+    (leading time axis): {METRIC_NAMES: () array} and "failed" (() bool). Jittable and
+    vmappable; the float dtype follows the trajectory's (float64 under x64). Same formulas,
+    with masks instead of boolean indexing: nan where the numpy version gives None or nan."""
+    t = traj.t_s
+    n = t.shape[0]
+    contact = traj.in_contact.astype(bool)
+    any_contact = jnp.any(contact)
+    first = jnp.where(any_contact, jnp.argmax(contact), n)
+    nan = jnp.asarray(jnp.nan, t.dtype)
+
+    e_mm = 1e3 * (traj.p_0_ee - traj.p_0_d)  # (n, 3)
+    ones = jnp.ones(n, bool)
+    mae, rmse = _masked_mae_rmse(e_mm, ones)
+    mae_c, rmse_c = _masked_mae_rmse(e_mm, contact)
+    aligned = traj.rho_align >= 0.99
+    any_aligned = jnp.any(aligned)
+    t_aligned = jnp.where(any_aligned, t[jnp.argmax(aligned)], nan)
+    mae_a, rmse_a = _masked_mae_rmse(e_mm, jnp.cumsum(aligned) > 0)
+
+    f_des = traj.rho_frc * traj.f_d_ee[:, force_axis]
+    f_err = traj.f_ext_ee[:, force_axis] - f_des
+    f_err_true = traj.f_true_ee[:, force_axis] - f_des
+    fmae, frmse = _masked_mae_rmse(f_err, ones)
+    fmae_c, frmse_c = _masked_mae_rmse(f_err, contact)
+    ftmae, ftrmse = _masked_mae_rmse(f_err_true, ones)
+
+    tool_z = traj.R_0_ee[:, :, 2]
+    b = -traj.surface_normal_0
+    cr = jnp.linalg.norm(jnp.cross(tool_z, b), axis=-1)
+    align = jnp.degrees(jnp.arctan2(cr, jnp.sum(tool_z * b, axis=-1)))
+    n_c = jnp.sum(contact)
+    lateral = jnp.linalg.norm(traj.f_true_ee[:, :2], axis=-1)
+    after = jnp.arange(n) >= first
+    n_after = jnp.sum(after)
+    obs_err = traj.f_ext_ee[:, :3] - traj.f_true_ee[:, :3]
+
+    out: dict[str, Any] = {}
+    for i, a in enumerate(AXES):
+        out[f"motion_mae_{a}_mm"] = mae[i]
+        out[f"motion_rmse_{a}_mm"] = rmse[i]
+        out[f"motion_mae_in_contact_{a}_mm"] = mae_c[i]
+        out[f"motion_rmse_in_contact_{a}_mm"] = rmse_c[i]
+        out[f"motion_mae_after_align_{a}_mm"] = mae_a[i]
+        out[f"motion_rmse_after_align_{a}_mm"] = rmse_a[i]
+    out.update(
+        rho_align_full_at_s=t_aligned,
+        force_mae_n=fmae, force_rmse_n=frmse,
+        force_mae_in_contact_n=fmae_c, force_rmse_in_contact_n=frmse_c,
+        force_true_mae_n=ftmae, force_true_rmse_n=ftrmse,
+        observer_error_rms_n=jnp.sqrt(jnp.mean(obs_err**2)),
+        lateral_force_max_n=jnp.where(n_c > 0, _max(jnp.where(contact, lateral, -jnp.inf)), 0.0),
+        tank_impedance_min_j=_min(traj.S_ti_j), tank_impedance_max_j=_max(traj.S_ti_j),
+        tank_force_min_j=_min(traj.S_tf_j), tank_force_max_j=_max(traj.S_tf_j),
+        duration_s=t[-1] - t[0] + (t[1] - t[0]),
+        first_contact_s=jnp.where(any_contact, t[jnp.minimum(first, n - 1)], nan),
+        contact_loss_fraction=jnp.where(
+            n_after > 0, 1.0 - jnp.sum(contact & after) / jnp.maximum(n_after, 1), 1.0
+        ),
+        alignment_mean_deg=jnp.where(
+            n_c > 0, jnp.sum(jnp.where(contact, align, 0.0)) / jnp.maximum(n_c, 1), nan
+        ),
+        alignment_max_deg=jnp.where(n_c > 0, _max(jnp.where(contact, align, -jnp.inf)), nan),
+        rho_align_min=_min(traj.rho_align), rho_align_max=_max(traj.rho_align),
+    )  # fmt: skip
+    peak = _max(jnp.abs(traj.tau_nm), axis=0)
+    for i in range(peak.shape[0]):
+        out[f"torque_peak_j{i + 1}_nm"] = peak[i]
+    out = {k: jnp.asarray(out[k], t.dtype) for k in METRIC_NAMES}
+    out["failed"] = jnp.asarray(traj.failed, bool)
+    return out
+
+
+# The passivity ledger of one environment, from the recorded tank levels (J).
+LEDGER_NAMES: tuple[str, ...] = tuple(
+    f"tank_{tank}_{what}"
+    for tank in ("impedance", "force")
+    for what in ("initial_j", "final_j", "drawn_j", "returned_j", "margin_low_j", "margin_high_j")
+)
+
+
+def tank_ledger_jax(traj: Any, S_ti_0_j, S_tf_0_j, limits_j) -> dict[str, Any]:
+    """Energy drawn from and returned to each tank, and how close it came to its limits.
+
+    limits_j: (S_ti_min, S_ti_max, S_tf_min, S_tf_max). Per tank, from the levels recorded
+    every `record_every` steps, starting at the initial level: drawn_j = sum of the decreases
+    between consecutive samples, returned_j = sum of the increases (so final - initial =
+    returned - drawn); margin_low_j = min level - lower limit (< 0: the limit was crossed at a
+    sample), margin_high_j = upper limit - max level. At the recorded resolution only: flows in
+    and out within one recording interval cancel, and a crossing between samples is not seen
+    (the tank's own discrete budget prevents one, `controller.tanks`).
+    """
+    out: dict[str, Any] = {}
+    for tank, S, S0, lo, hi in (
+        ("impedance", traj.S_ti_j, S_ti_0_j, limits_j[0], limits_j[1]),
+        ("force", traj.S_tf_j, S_tf_0_j, limits_j[2], limits_j[3]),
+    ):
+        levels = jnp.concatenate([jnp.reshape(jnp.asarray(S0, S.dtype), (1,)), S])
+        dS = jnp.diff(levels)
+        out[f"tank_{tank}_initial_j"] = levels[0]
+        out[f"tank_{tank}_final_j"] = levels[-1]
+        out[f"tank_{tank}_drawn_j"] = jnp.sum(jnp.maximum(-dS, 0.0))
+        out[f"tank_{tank}_returned_j"] = jnp.sum(jnp.maximum(dS, 0.0))
+        out[f"tank_{tank}_margin_low_j"] = _min(S) - lo
+        out[f"tank_{tank}_margin_high_j"] = hi - _max(S)
+    return {k: out[k] for k in LEDGER_NAMES}

@@ -1,0 +1,220 @@
+"""Metrics on the device against the numpy metrics, the tanks' ledger and the success checks.
+
+The reference is `metrics.trajectory_metrics` (numpy, float64 arithmetic), through
+`metrics.flat_metrics` (the tuner's names). The JAX function is checked twice on the same
+synthetic trajectories (random values, contact patterns with and without contact, frozen
+failures):
+- under x64 with float64 inputs: the same formulas in the same precision, so every value
+  agrees to X64_RTOL (1e-12: a few ulps of float64 over sums of at most N_REC terms);
+- in float32 (as on the device): sums of N_REC = 200 float32 terms carry a relative error
+  of at most N_REC * 2^-24 = 1.2e-5, and arctan2 / sqrt about 1e-7; F32_RTOL = 1e-4 leaves
+  8x margin, F32_ATOL = 1e-4 in each column's unit (mm, N, deg, J, s, N m) covers the
+  near-zero values.
+"""
+
+import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
+
+# isort: split
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from vaufic_jax import metrics, robot, rollout, so3
+from vaufic_jax.batch import checks
+from vaufic_jax.batch.config import SuccessCriteria
+from vaufic_jax.controller import make_params
+
+N_REC = 200
+X64_RTOL = 1e-12
+F32_RTOL = 1e-4
+F32_ATOL = 1e-4
+PATTERNS = ("random", "none", "all", "late", "failed_nan")
+
+
+def synthetic(pattern: str, seed: int, dtype=np.float32) -> dict[str, np.ndarray]:
+    """One environment's trajectory fields (time axis first) with a contact `pattern`."""
+    rng = np.random.default_rng(seed)
+    n = N_REC
+    t = (np.arange(n) + 1) * 0.01
+    w = rng.normal(0, 0.3, (n, 3))
+    R = np.stack([np.asarray(so3.exp(jnp.asarray(v))) for v in w]) @ robot.R_0_EE_DOWN
+    normal = rng.normal(0, 0.1, (n, 3)) + np.array([0.0, 0.0, 1.0])
+    normal /= np.linalg.norm(normal, axis=1, keepdims=True)
+    contact = {
+        "random": rng.random(n) < 0.7,
+        "none": np.zeros(n, bool),
+        "all": np.ones(n, bool),
+        "late": np.arange(n) >= n - 3,
+        "failed_nan": rng.random(n) < 0.5,
+    }[pattern]
+    rho = np.clip(rng.uniform(-0.2, 1.2, n), 0, 1) * (0.98 if pattern == "none" else 1.0)
+    tr = dict(
+        t_s=t,
+        q=robot.Q_READY + rng.normal(0, 0.1, (n, 7)),
+        p_0_ee=rng.normal(0, 0.01, (n, 3)),
+        R_0_ee=R,
+        p_0_d=rng.normal(0, 0.01, (n, 3)),
+        x_err_ee=rng.normal(0, 0.01, (n, 6)),
+        f_ext_ee=rng.normal(0, 5, (n, 6)),
+        f_true_ee=rng.normal(0, 5, (n, 6)),
+        f_d_ee=np.tile([0, 0, 15.0, 0, 0, 0], (n, 1)),
+        rho_align=rho,
+        rho_frc=rng.uniform(0, 1, n),
+        C=rng.uniform(0, 1, n),
+        theta_rad=rng.uniform(0, 0.3, n),
+        zeta=rng.uniform(0, 1, n),
+        S_ti_j=24.5 + np.cumsum(rng.normal(0, 0.1, n)),
+        S_tf_j=np.clip(2.0 + np.cumsum(rng.normal(0, 0.02, n)), 1.0, 2.0),
+        tau_nm=rng.normal(0, 5, (n, 7)),
+        surface_normal_0=normal,
+        surface_height_m=rng.uniform(0, 0.06, n),
+        in_contact=contact,
+        failed=np.asarray(pattern == "failed_nan"),
+        fail_step=np.asarray(n * 5 if pattern == "failed_nan" else n * 10, np.int32),
+    )
+    tr = {k: (v.astype(dtype) if v.dtype.kind == "f" else v) for k, v in tr.items()}
+    if pattern == "failed_nan":  # frozen NaNs from the failure on, as a failed env records
+        for k in ("p_0_ee", "f_ext_ee", "tau_nm", "S_ti_j"):
+            tr[k][n // 2 :] = np.nan
+    return tr
+
+
+def _compare(got: dict, want: dict, rtol: float, atol: float) -> dict:
+    bad = {}
+    for k in metrics.METRIC_NAMES:
+        g, w = float(got[k]), want[k]
+        if math.isnan(w) and math.isnan(g):
+            continue
+        if not (abs(g - w) <= atol + rtol * abs(w)):
+            bad[k] = (g, w)
+    if bool(got["failed"]) != want["failed"]:
+        bad["failed"] = (bool(got["failed"]), want["failed"])
+    return bad
+
+
+def test_metric_names_align_with_the_tuner():
+    """The tuner's scalar names (vaufic_jax.tuning._scalar_metrics) are metric names here."""
+    tuner = {
+        "force_mae_n", "force_rmse_n", "force_true_mae_n", "alignment_mean_deg",
+        "alignment_max_deg", "contact_loss_fraction", "tank_impedance_min_j",
+        "tank_force_min_j", *(f"motion_{s}_{a}_mm" for s in ("mae", "rmse") for a in "xyz"),
+    }  # fmt: skip
+    assert tuner <= set(metrics.METRIC_NAMES)
+    assert len(set(metrics.METRIC_NAMES)) == len(metrics.METRIC_NAMES)
+
+
+@pytest.mark.parametrize("pattern", PATTERNS)
+def test_device_metrics_equal_numpy_metrics_in_float64(pattern):
+    tr = synthetic(pattern, seed=PATTERNS.index(pattern), dtype=np.float64)
+    with np.errstate(all="ignore"):
+        want = metrics.flat_metrics(metrics.trajectory_metrics(rollout.Trajectory(**tr)))
+    with jax.enable_x64(True):
+        traj = rollout.Trajectory(**{k: jnp.asarray(v) for k, v in tr.items()})
+        got = jax.device_get(jax.jit(metrics.trajectory_metrics_jax)(traj))
+        assert got["force_mae_n"].dtype == np.float64
+    assert _compare(got, want, X64_RTOL, 0.0) == {}
+
+
+def test_device_metrics_match_numpy_in_float32_batched():
+    """vmapped over a batch of the patterns, float32: within the derived tolerance."""
+    trs = [synthetic(p, seed=10 + i) for i, p in enumerate(PATTERNS)]
+    batch = rollout.Trajectory(**{k: np.stack([t[k] for t in trs]) for k in trs[0]})
+    got = jax.device_get(jax.jit(jax.vmap(metrics.trajectory_metrics_jax))(batch))
+    for i, tr in enumerate(trs):
+        with np.errstate(all="ignore"):
+            want = metrics.flat_metrics(metrics.trajectory_metrics(rollout.Trajectory(**tr)))
+        row = {k: v[i] for k, v in got.items()}
+        assert _compare(row, want, F32_RTOL, F32_ATOL) == {}, PATTERNS[i]
+
+
+def test_no_contact_gives_nan_where_numpy_gives_none():
+    tr = synthetic("none", seed=3)
+    got = jax.device_get(jax.jit(metrics.trajectory_metrics_jax)(rollout.Trajectory(**tr)))
+    for k in ("first_contact_s", "alignment_mean_deg", "alignment_max_deg",
+              "force_mae_in_contact_n", "motion_mae_in_contact_x_mm", "rho_align_full_at_s"):  # fmt: skip
+        assert math.isnan(got[k]), k
+    assert got["contact_loss_fraction"] == 1.0 and got["lateral_force_max_n"] == 0.0
+
+
+# ------------------------------------------------------------------------------------ ledger
+
+
+def test_tank_ledger_balances_and_margins():
+    tr = synthetic("random", seed=5)
+    p = make_params()
+    lim = (1.0, 32.0, 1.0, 2.0)
+    led = jax.device_get(
+        jax.jit(metrics.tank_ledger_jax)(rollout.Trajectory(**tr), p.S_ti_0_j, p.S_tf_0_j, lim)
+    )
+    for tank, S, S0 in (("impedance", tr["S_ti_j"], 24.5), ("force", tr["S_tf_j"], 2.0)):
+        levels = np.concatenate([[S0], S.astype(np.float64)])
+        d = np.diff(levels)
+        assert led[f"tank_{tank}_initial_j"] == pytest.approx(S0)
+        assert led[f"tank_{tank}_final_j"] == pytest.approx(S[-1])
+        assert led[f"tank_{tank}_drawn_j"] == pytest.approx(-d[d < 0].sum(), rel=F32_RTOL)
+        assert led[f"tank_{tank}_returned_j"] == pytest.approx(d[d > 0].sum(), rel=F32_RTOL)
+        # final - initial = returned - drawn (the ledger balances)
+        net = led[f"tank_{tank}_returned_j"] - led[f"tank_{tank}_drawn_j"]
+        assert net == pytest.approx(S[-1] - S0, abs=1e-4)
+    assert led["tank_impedance_margin_low_j"] == pytest.approx(tr["S_ti_j"].min() - 1.0)
+    assert led["tank_force_margin_high_j"] == pytest.approx(2.0 - tr["S_tf_j"].max())
+
+
+# ------------------------------------------------------------------------------------ checks
+
+
+def _clean() -> dict[str, np.ndarray]:
+    """A trajectory in contact from sample 5 on, inside every limit."""
+    n = 20
+    z = lambda *s: np.zeros((n, *s), np.float32)  # noqa: E731
+    R = np.broadcast_to(robot.R_0_EE_DOWN.astype(np.float32), (n, 3, 3)).copy()
+    normal = z(3)
+    normal[:, 2] = 1.0
+    contact = np.zeros(n, bool)
+    contact[5:] = True
+    q = np.broadcast_to(robot.Q_READY.astype(np.float32), (n, 7)).copy()
+    return dict(
+        t_s=np.arange(n, dtype=np.float32) * 0.01, q=q, p_0_ee=z(3), R_0_ee=R, p_0_d=z(3),
+        x_err_ee=z(6), f_ext_ee=z(6), f_true_ee=z(6), f_d_ee=z(6), rho_align=z(), rho_frc=z(),
+        C=z(), theta_rad=z(), zeta=z(), S_ti_j=z() + 24.5, S_tf_j=z() + 2.0, tau_nm=z(7),
+        surface_normal_0=normal, surface_height_m=z(), in_contact=contact,
+        failed=np.asarray(False), fail_step=np.asarray(200, np.int32),
+    )  # fmt: skip
+
+
+_row = jax.jit(checks.device_row)
+_LIM = checks.limits(SuccessCriteria(), make_params())
+
+
+@pytest.mark.parametrize(
+    ("edit", "reason"),
+    [
+        (lambda tr: tr["tau_nm"].__setitem__((3, 4), 12.5), "ok_torque_limits"),  # > 12 N m
+        (
+            lambda tr: tr["q"].__setitem__((3, 3), robot.JOINT_POS_LIMITS_RAD[3, 1] + 0.01),
+            "ok_joint_limits",
+        ),
+        (lambda tr: tr["S_ti_j"].__setitem__(9, 32.5), "ok_tanks"),  # S_t,i max 32 J
+        (lambda tr: tr["S_tf_j"].__setitem__(9, 0.9), "ok_tanks"),  # S_t,f min 1 J
+        (lambda tr: tr["in_contact"].__setitem__(slice(8, 10), False), "ok_contact_held"),
+        (lambda tr: tr["in_contact"].__setitem__(slice(None), False), "ok_first_contact"),
+        (lambda tr: tr["p_0_ee"].__setitem__((7, 0), np.nan), "ok_no_failure"),
+        (lambda tr: tr.__setitem__("failed", np.asarray(True)), "ok_no_failure"),
+    ],
+)
+def test_success_reasons_flag_each_violation(edit, reason):
+    row = jax.device_get(_row(rollout.Trajectory(**_clean()), _LIM))
+    assert row["success"], {r: row[r] for r in checks.REASONS}
+    tr = _clean()
+    edit(tr)
+    row = jax.device_get(_row(rollout.Trajectory(**tr), _LIM))
+    assert not row[reason] and not row["success"]
+    if reason == "ok_tanks":
+        assert row["tank_impedance_crossed"] or row["tank_force_crossed"]
+    # Losing 2 of 15 contact samples (13 %) breaks "contact held" but not "first contact".
+    if reason == "ok_contact_held":
+        assert row["ok_first_contact"]
+        assert row["contact_loss_fraction"] == pytest.approx(2 / 15)
