@@ -8,6 +8,11 @@ uniformly among those that keep the surface within [MARGIN_M, ELEVATION_M - MARG
 
 Deterministic given the key: sample i uses a numpy generator seeded by (key data, i), so it does
 not depend on n (the first m of n samples equal `sample_surfaces(key, m)`).
+
+`sample_surfaces_batched` is the same sampler in JAX for a whole batch at once (one key per
+sample, vectorised rejection, validation on the same grid in JAX); batched evaluation uses it.
+Its random stream is JAX's: it draws other samples than `sample_surfaces` from the same
+distributions.
 """
 
 import math
