@@ -1,13 +1,15 @@
 """Batched evaluation of VA-UFIC on N random curvatures (vaufic_jax.batch.evaluate).
 
-    python experiments/batch_eval.py --n 256 --out results/batch --chunk 16 --vision oracle
+    python experiments/batch_eval.py --n 256 --out results/batch --chunk 64 --vision oracle
 
-writes DIR/rows.csv (one row per environment: metrics, success reasons, seeds, surface),
-DIR/summary.json (counts, success rates, distributions, machine, times, env-steps/s) and
-DIR/dist_*.png. --devices K shards each chunk over K devices; on a CPU-only machine it makes K
-virtual CPU devices (XLA_FLAGS, set here before jax is imported). --params FILE evaluates
-tuned gains (the summary.json of tuning/optimize_gains.py, or a checkpoint's params.json)
-instead of Table I.
+writes DIR/rows.csv (one row per environment, written as chunks finish: metrics, the tanks'
+ledger, success reasons, seeds, surface, start pose, q0), DIR/summary.json (counts, success
+rates, per-kind table, distributions, machine, times, env-steps/s), DIR/summary.md (the
+per-kind table) and DIR/dist_*.png. --devices K shards each chunk over K devices; on a
+CPU-only machine it makes K virtual CPU devices (XLA_FLAGS, set here before jax is imported).
+--params FILE evaluates tuned gains (the summary.json of tuning/optimize_gains.py, or a
+checkpoint's params.json) instead of Table I. --chunk defaults to as few chunks as fit 64
+environments per CPU device or 16,384 per GPU (the device's rate grows with the batch).
 """
 
 import os
@@ -30,12 +32,16 @@ def _virtual_cpu_devices(argv: list[str]) -> None:
 _virtual_cpu_devices(sys.argv)
 
 import argparse
+import contextlib
 import json
 import pathlib
 
 import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 
 # isort: split
+import jax
+from vaufic_jax.scenes import KINDS
+
 from vaufic_jax import batch, tuning
 
 
@@ -43,38 +49,65 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--n", type=int, required=True, help="number of environments")
     ap.add_argument("--out", type=pathlib.Path, required=True)
-    ap.add_argument("--chunk", type=int, default=16, help="envs per jitted chunk")
-    ap.add_argument("--vision", default="jax", choices=["jax", "oracle"])
+    ap.add_argument("--chunk", type=int, default=None,
+                    help="envs per compiled chunk (default: auto, config.auto_chunk)")  # fmt: skip
+    ap.add_argument("--vision", default="jax", choices=["jax", "oracle", "none"])
     ap.add_argument("--duration", type=float, default=20.0, help="s (the paper: 20)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--devices", type=int, default=None, help="shard over the first K devices")
     ap.add_argument(
         "--noise", type=float, default=batch.DEFAULT_OBSERVER_NOISE_NM, help="torque noise, N m"
     )
-    ap.add_argument("--workers", type=int, default=0, help="host processes preparing envs")
+    ap.add_argument("--kinds", default=",".join(KINDS), help="comma list of surface kinds")
+    ap.add_argument("--resample", type=int, default=0,
+                    help="redraws of an environment whose setup fails (0: flag it)")  # fmt: skip
+    ap.add_argument("--depth", type=int, default=2, help="chunks in flight")
+    ap.add_argument("--workers", type=int, default=0, help=argparse.SUPPRESS)
     ap.add_argument("--params", type=pathlib.Path,
                     help="tuned gains: a tuning summary.json or checkpoint params.json")  # fmt: skip
+    ap.add_argument("--profile", type=pathlib.Path,
+                    help="write an XLA profiler trace of the run here (TensorBoard / XProf)")  # fmt: skip
     ap.add_argument("--no-progress", action="store_true")
     args = ap.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
-
+    if args.workers:
+        ap.error(
+            "--workers is gone: environments are now prepared on the device in batched JAX "
+            "(vaufic_jax.batch.environments), overlapped with the rollouts; drop the flag"
+        )
     params = tuning.load_params(args.params) if args.params else None
-    rows, summary = batch.evaluate(
-        args.n, seed=args.seed, params=params, vision=args.vision, duration_s=args.duration,
-        chunk_size=args.chunk, observer_noise=args.noise, devices=args.devices,
-        progress=not args.no_progress, workers=args.workers,
+    config = batch.BatchConfig(
+        n=args.n, seed=args.seed, vision=args.vision, duration_s=args.duration, params=params,
+        chunk_size=args.chunk, devices=args.devices, observer_noise_nm=args.noise,
+        kinds=tuple(k.strip() for k in args.kinds.split(",") if k.strip()),
+        resample_attempts=args.resample, pipeline_depth=args.depth,
     )  # fmt: skip
+    try:
+        config.validate()
+    except batch.BatchConfigError as e:
+        ap.error(str(e))
+    args.out.mkdir(parents=True, exist_ok=True)
+    writer = batch.RowsWriter(args.out / "rows.csv")
+    trace = jax.profiler.trace(str(args.profile)) if args.profile else contextlib.nullcontext()
+    try:
+        with trace:
+            rows, summary = batch.evaluate(config, progress=not args.no_progress, on_rows=writer)
+    finally:
+        writer.close()
     summary["command"] = "python experiments/batch_eval.py " + " ".join(sys.argv[1:])
-    batch.write_rows_csv(rows, args.out / "rows.csv")
     (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
+    table = batch.per_kind_table(summary)
+    (args.out / "summary.md").write_text(table + "\n")
     batch.plot_distributions(rows, args.out)
     c, t = summary["counts"], summary["timing"]
-    rate = summary["success_rate"]
+    print(table)
     print(
-        f"{c['n']} envs: {c['n_success']} success ({rate:.1%}), {c['n_setup_failed']} setup "
-        f"failed, {c['n_failed']} failed; compile {t['compile_s']:.1f} s, run {t['run_s']:.1f} s, "
-        f"{t['env_steps_per_s'] or 0:.0f} env-steps/s end to end "
-        f"({t['device_env_steps_per_s'] or 0:.0f} waiting on {len(t['devices'])} device(s))"
+        f"{c['n']} envs: {c['n_success']} success ({summary['success_rate']:.1%}), "
+        f"{c['n_setup_failed']} setup failed, {c['n_failed']} failed, {c['n_nonfinite']} "
+        f"non-finite, {c['n_chunk_crashed']} in crashed chunks, {c['n_tank_crossed']} crossed "
+        f"a tank limit; compile {t['compile_wall_s']:.1f} s, run {t['run_s']:.1f} s, wall "
+        f"{t['wall_s']:.1f} s; {t['env_steps_per_s'] or 0:,.0f} env-steps/s end to end, "
+        f"{t['device_env_steps_per_s'] or 0:,.0f} on {len(t['devices'])} device(s) "
+        f"(idle {t['device_idle_s']:.2f} s)"
     )
     print(f"wrote {args.out}")
 

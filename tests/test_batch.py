@@ -1,17 +1,21 @@
-"""Batched evaluation: per-env inputs from (seed, i) only, failure isolation, determinism
-across runs, chunk sizes and devices, the success checks, the summary and the CLI.
+"""Batched evaluation: settings, rows and summary, failure isolation, determinism across runs,
+chunk sizes, batch positions and devices, today's per-environment path, and the CLI.
 
-Rollouts are short (0.3 s, oracle vision); each distinct chunk shape costs one compile
-(~60-70 s on the 2-core machine), so the tests that roll out are marked slow and share
-module-scoped runs.
+Rollouts are short (0.3 s, oracle vision); each distinct chunk shape costs one compile of the
+run program (~60-90 s on the 2-core machine) and one of the preparation (~30 s), so the tests
+that roll out are marked slow and share module-scoped runs and one `ProgramCache`.
 
 Float tolerances, stated: the same compiled program (same chunk size and devices) gives
-bit-identical rows run to run, with or without a NaN neighbour, and with padding. Another
-chunk size, or the same chunk sharded over 2 devices, is another XLA program; its float32
-rounding differs by an ulp from the first step on (measured: tau at step 0), which the contact
-dynamics amplify to ~6e-4 relative after 0.3 s (chunk 2 vs 4, and 2 devices vs 1). Rows across
-programs are compared with CROSS_WIDTH_RTOL / _ATOL (about 15x the measured spread); every flag
-and integer column must still be equal.
+bit-identical rows run to run, with or without a NaN neighbour, with padding, and at another
+position in the chunk. Another chunk size, or the same chunk sharded over 2 devices, is
+another XLA program; its float32 rounding differs by an ulp from the first step on, which
+the contact dynamics amplify to ~6e-4 relative after 0.3 s (chunk 2 vs 4, and 2 devices vs
+1). Rows across programs are compared with CROSS_WIDTH_RTOL / _ATOL (about 15x the measured
+spread); every flag and integer column must still be equal. Today's path (q0 from the C IK,
+stopped at 1e-4 m / 1e-3 rad, and the numpy metrics per environment) starts within 3e-5 rad
+of the batched IK's q0 (run to float32 resolution) on these environments and its rows agree
+with the batch rows within the same cross-program tolerances (measured: at most 0.25 %
+relative, on force_true_mae_n, 4x inside them).
 """
 
 import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
@@ -26,27 +30,47 @@ import pathlib
 import subprocess
 import sys
 
-import mujoco
+import jax
+import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vaufic_jax import batch, experiment, robot, rollout
+from vaufic_jax import experiment, metrics, rollout, sensing
+from vaufic_jax.batch import (
+    REASONS,
+    BatchConfig,
+    BatchConfigError,
+    ProgramCache,
+    StartJitter,
+    SuccessCriteria,
+    envs_from_surfaces,
+    evaluate,
+    evaluate_envs,
+    make_envs,
+    per_kind_table,
+    round_chunk,
+    summarize,
+    write_rows_csv,
+)
+from vaufic_jax.batch.reporting import RowsWriter
+from vaufic_jax.controller import make_params
+from vaufic_jax.policy import paper_policy
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 SEED = 0
 N_ENVS = 4
 DURATION_S = 0.3
-RUN = dict(vision="oracle", duration_s=DURATION_S, progress=False)
+CFG = BatchConfig(n=N_ENVS, seed=SEED, vision="oracle", duration_s=DURATION_S, chunk_size=4)
 CROSS_WIDTH_RTOL = 1e-2
 CROSS_WIDTH_ATOL = 1e-3  # in each column's unit (mm, N, deg, J, N m, s, fraction)
-IK_POS_TOL_M = 2e-4  # solve_ik converges to 1e-4 m
-IK_ROT_TOL_RAD = 2e-3  # and 1e-3 rad
 
 
-def _diff(a: dict, b: dict, rtol: float = 0.0, atol: float = 0.0) -> dict:
+def _diff(a: dict, b: dict, rtol: float = 0.0, atol: float = 0.0, skip=()) -> dict:
     """Columns where rows a and b differ (floats within rtol/atol, NaN == NaN; others exactly)."""
     out = {}
     for k in a.keys() | b.keys():
+        if k.startswith(tuple(skip)):
+            continue
         x, y = a.get(k), b.get(k)
         if isinstance(x, float) and isinstance(y, float):
             same = (math.isnan(x) and math.isnan(y)) or abs(x - y) <= atol + rtol * abs(y)
@@ -57,233 +81,251 @@ def _diff(a: dict, b: dict, rtol: float = 0.0, atol: float = 0.0) -> dict:
     return out
 
 
-@pytest.fixture(scope="module")
-def specs():
-    return [batch.make_env(SEED, i) for i in range(N_ENVS)]
-
-
-@pytest.fixture(scope="module")
-def rows4(specs):
-    rows, timing = batch.run_envs(specs, chunk_size=4, **RUN)
-    return rows, timing
-
-
 # ----------------------------------------------------------------------------- fast (no compile)
 
 
-def test_env_inputs_depend_only_on_seed_and_index(specs):
-    again = batch.make_env(SEED, 2)
-    s = specs[2]
-    assert again.kind == s.kind and again.start == s.start
-    np.testing.assert_array_equal(again.key, s.key)
-    np.testing.assert_array_equal(again.q0, s.q0)
-    for f in batch.SURFACE_FIELDS:
-        assert getattr(again.surface, f) == getattr(s.surface, f)
-    keys = {tuple(x.key.tolist()) for x in specs}
-    assert len(keys) == N_ENVS, "every env has its own noise key"
-    other = batch.make_env(SEED + 1, 2)
-    assert tuple(other.key.tolist()) != tuple(s.key.tolist())
-    assert other.start != s.start
-
-
-def test_start_pose_jitter_and_ik_against_mujoco_c(specs):
-    """Each start lies within the jitter box around the paper's start, and q0 puts the ee
-    there (MuJoCo C forward kinematics, independent of the IK's own check)."""
-    base, jit = experiment.StartPose(), batch.StartJitter()
-    for s in specs:
-        assert abs(s.start.xy_s[0] - base.xy_s[0]) <= jit.xy_m
-        assert abs(s.start.xy_s[1] - base.xy_s[1]) <= jit.xy_m
-        assert abs(s.start.clearance_m - base.clearance_m) <= jit.clearance_m
-        assert abs(s.start.tilt_deg - base.tilt_deg) <= jit.tilt_deg
-        cm = experiment.model_for(s.surface)
-        d = mujoco.MjData(cm)
-        d.qpos[:7] = s.q0
-        mujoco.mj_forward(cm, d)
-        p, R = robot.ee_pose(cm, d)
-        p_want, R_want = experiment.start_pose_0(s.surface, s.start)
-        assert np.linalg.norm(p - p_want) < IK_POS_TOL_M
-        cos = np.clip((np.trace(R_want.T @ R) - 1) / 2, -1, 1)
-        assert np.arccos(cos) < IK_ROT_TOL_RAD
-        assert d.ncon == 0, "the start is out of contact"
-    assert len({s.start for s in specs}) == N_ENVS
-
-
-def test_unreachable_start_is_a_flagged_row(monkeypatch, specs):
-    def unreachable(*a, **k):
-        raise robot.UnreachableError("no configuration reaches it")
-
-    monkeypatch.setattr(experiment, "start_configuration", unreachable)
-    s = batch.make_env(SEED, 7)
-    assert s.q0 is None and "no configuration" in s.setup_error
-    # Only setup failures: rows come back without any rollout (no compile).
-    rows, timing = batch.run_envs([s], chunk_size=4, **RUN)
-    (r,) = rows
-    assert r["setup_failed"] and not r["success"] and r["index"] == 7
-    assert not any(r[k] for k in batch.REASONS)
-    assert timing["n_chunks"] == 0
-    summary = batch.summarize(rows)
-    assert summary["counts"]["n_setup_failed"] == 1 and summary["success_rate"] == 0.0
-
-
 @pytest.mark.parametrize(
-    "call",
+    "change",
     [
-        lambda: batch.evaluate(0, seed=0),
-        lambda: batch.evaluate(2, seed=-1),
-        lambda: batch.evaluate(2, seed=0, chunk_size=0, vision="oracle"),
-        lambda: batch.evaluate(2, seed=0, vision="open3d"),
-        lambda: batch.evaluate(2, seed=0, devices=10_000),
-        lambda: batch.evaluate(2, seed=0, start_jitter=batch.StartJitter(clearance_m=0.02)),
-        lambda: batch.evaluate(2, seed=0, observer_noise=-1.0),
-        lambda: batch.evaluate(2, seed=0, workers=-1),
-        lambda: batch.evaluate(2, seed=0, criteria=batch.SuccessCriteria(max_contact_loss=2.0)),
+        dict(n=0), dict(n=2.5), dict(seed=-1), dict(seed=2**32), dict(chunk_size=0),
+        dict(vision="open3d"), dict(vision="external"), dict(devices=10_000), dict(devices=[]),
+        dict(start_jitter=StartJitter(clearance_m=0.02)),
+        dict(start_jitter=StartJitter(tilt_deg=-1.0)), dict(observer_noise_nm=-1.0),
+        dict(criteria=SuccessCriteria(max_contact_loss=2.0)), dict(kinds=("flat", "nope")),
+        dict(kinds=()), dict(kinds=("flat", "flat")), dict(resample_attempts=-1),
+        dict(duration_s=0.0), dict(duration_s=float("nan")), dict(record_every=7),
+        dict(record_every=0), dict(duration_s=0.01), dict(pipeline_depth=0),
+        dict(params="table1"), dict(options=None),
     ],
-)
-def test_bad_settings_raise_before_any_rollout(call):
-    with pytest.raises(ValueError):
-        call()
+)  # fmt: skip
+def test_bad_settings_raise_domain_errors_before_any_compile(change):
+    cfg = BatchConfig(**{**dict(vision="oracle", duration_s=DURATION_S), **change})
+    with pytest.raises(BatchConfigError):
+        cfg.validate()
+    with pytest.raises(BatchConfigError):
+        evaluate(cfg, progress=False)  # validates first: no compile, no rollout
 
 
-def test_bad_batch_settings_are_domain_errors():
-    for call in (
-        lambda: batch.evaluate(0, seed=0),
-        lambda: batch.round_chunk(0, 1),
-        lambda: batch.resolve_devices(10_000),
-        lambda: batch.StartJitter(tilt_deg=-1.0).validate(experiment.StartPose()),
-    ):
-        with pytest.raises(batch.BatchConfigError):
-            call()
+def test_bad_indices_raise():
+    for idx in ([], [0, 0], [-1], [[0, 1]], [0.5]):
+        with pytest.raises(BatchConfigError):
+            evaluate(CFG, indices=np.asarray(idx), progress=False)
 
 
 @pytest.mark.parametrize(("chunk", "devices", "want"), [(16, 1, 16), (5, 2, 6), (1, 4, 4)])
 def test_chunk_rounded_up_to_device_multiple(chunk, devices, want):
-    assert batch.round_chunk(chunk, devices) == want
+    assert round_chunk(chunk, devices) == want
+    with pytest.raises(BatchConfigError):
+        round_chunk(0, devices)
 
 
-def _synthetic_traj(n_rec: int = 20) -> dict[str, np.ndarray]:
-    """A batch-of-one trajectory in contact from sample 5 on, inside every limit."""
-    t = np.arange(n_rec, dtype=np.float32) * 0.01
-    z = lambda *s: np.zeros((1, n_rec, *s), np.float32)  # noqa: E731
-    R = np.broadcast_to(robot.R_0_EE_DOWN.astype(np.float32), (1, n_rec, 3, 3)).copy()
-    normal = z(3)
-    normal[..., 2] = 1.0
-    contact = np.zeros((1, n_rec), bool)
-    contact[:, 5:] = True
-    q = np.broadcast_to(robot.Q_READY.astype(np.float32), (1, n_rec, 7)).copy()
-    return dict(
-        t_s=t[None], q=q, p_0_ee=z(3), R_0_ee=R, p_0_d=z(3), x_err_ee=z(6), f_ext_ee=z(6),
-        f_true_ee=z(6), f_d_ee=z(6), rho_align=z(), rho_frc=z(), C=z(), theta_rad=z(), zeta=z(),
-        S_ti_j=z() + 24.5, S_tf_j=z() + 2.0, tau_nm=z(7), surface_normal_0=normal,
-        surface_height_m=z(), in_contact=contact, failed=np.zeros(1, bool),
-        fail_step=np.full(1, 200, np.int32),
-    )  # fmt: skip
+def test_config_is_data():
+    cfg = CFG.validate()
+    j = cfg.to_json()
+    assert j["n"] == N_ENVS and j["vision"] == "oracle" and j["devices"] == ["cpu:0"]
+    json.dumps(j)
+    assert cfg.loop_config().n_steps == round(DURATION_S / 1e-3)
+    assert cfg.rounded_chunk() == 4
 
 
-@pytest.mark.parametrize(
-    ("edit", "reason"),
-    [
-        (lambda tr: tr["tau_nm"].__setitem__((0, 3, 4), 12.5), "ok_torque_limits"),  # > 12 N m
-        (
-            lambda tr: tr["q"].__setitem__((0, 3, 3), robot.JOINT_POS_LIMITS_RAD[3, 1] + 0.01),
-            "ok_joint_limits",
-        ),
-        (lambda tr: tr["S_ti_j"].__setitem__((0, 9), 32.5), "ok_tanks"),  # S_t,i max 32 J
-        (lambda tr: tr["S_tf_j"].__setitem__((0, 9), 0.9), "ok_tanks"),  # S_t,f min 1 J
-        (lambda tr: tr["in_contact"].__setitem__((0, slice(8, 10)), False), "ok_contact_held"),
-        (lambda tr: tr["in_contact"].__setitem__((0, slice(None)), False), "ok_first_contact"),
-        (lambda tr: tr["p_0_ee"].__setitem__((0, 7, 0), np.nan), "ok_no_failure"),
-        (lambda tr: tr["failed"].__setitem__(0, True), "ok_no_failure"),
-    ],
-)
-def test_success_reasons_flag_each_violation(specs, edit, reason):
-    tanks = (1.0, 32.0, 1.0, 2.0)  # Table I limits
-    crit = batch.SuccessCriteria()
-    clean = rollout.Trajectory(**_synthetic_traj())
-    row = batch._env_row(specs[0], clean, 0, tanks, crit)
-    assert row["success"], {r: row[r] for r in batch.REASONS}
-    tr = _synthetic_traj()
-    edit(tr)
-    row = batch._env_row(specs[0], rollout.Trajectory(**tr), 0, tanks, crit)
-    assert not row[reason] and not row["success"]
-    # Losing 2 of 15 contact samples (13 %) breaks "contact held" but not "first contact".
-    if reason == "ok_contact_held":
-        assert row["ok_first_contact"]
-        assert row["contact_loss_fraction"] == pytest.approx(2 / 15)
-
-
-def test_summary_counts_rates_and_distributions(specs):
+def _fake_rows():
     rng = np.random.default_rng(0)
     rows = []
     kinds = ["flat", "flat", "bump", "bump", "bump", "step"]
     for i, k in enumerate(kinds):
-        r = {"index": i, "kind": k, "setup_failed": i == 5, "failed": i == 4}
-        r.update({x: True for x in batch.REASONS})
+        r = {"index": i, "kind": k, "setup_failed": i == 5, "failed": i == 4,
+             "setup_error": "ik_not_converged" if i == 5 else "", "chunk_crashed": False,
+             "tank_impedance_crossed": False, "tank_force_crossed": i == 3,
+             "tank_impedance_margin_low_j": 5.0, "tank_force_margin_low_j": -0.5 * (i == 3)}  # fmt: skip
+        r.update({x: i != 5 for x in REASONS})
         r["success"] = i in (0, 2)
         r["force_mae_n"] = float(rng.uniform(0, 5))
         rows.append(r)
-    s = batch.summarize(rows)
-    assert s["counts"] == {
-        "n": 6, "n_setup_failed": 1, "n_run": 5, "n_failed": 1, "n_success": 2,
-        "reasons_failed": {x: 0 for x in batch.REASONS},
-    }  # fmt: skip
+    return rows
+
+
+def test_summary_counts_rates_and_distributions():
+    rows = _fake_rows()
+    s = summarize(rows)
+    c = s["counts"]
+    assert (c["n"], c["n_setup_failed"], c["n_run"], c["n_failed"], c["n_success"]) == (
+        6, 1, 5, 1, 2,
+    )  # fmt: skip
+    assert c["setup_reasons"] == {"ik_not_converged": 1} and c["n_tank_crossed"] == 1
+    assert c["n_chunk_crashed"] == 0 and c["n_nonfinite"] == 0
     assert s["success_rate"] == pytest.approx(2 / 6)
     assert s["success_rate_of_run"] == pytest.approx(2 / 5)
-    assert s["per_kind"]["bump"] == {"n": 3, "n_success": 1, "success_rate": pytest.approx(1 / 3)}
+    assert s["per_kind"]["bump"]["n"] == 3 and s["per_kind"]["bump"]["n_success"] == 1
+    assert s["per_kind"]["step"]["n_setup_failed"] == 1
+    assert s["tank_min_margin_low_j"]["force"] == pytest.approx(-0.5)
     good = np.array([rows[i]["force_mae_n"] for i in range(4)])  # ran and did not fail
     d = s["distributions"]["force_mae_n"]
     assert d["n"] == 4
     assert d["mean"] == pytest.approx(good.mean())
     assert d["median"] == pytest.approx(np.median(good))
     assert d["p95"] == pytest.approx(np.percentile(good, 95))
+    assert d["min"] == pytest.approx(good.min())
     json.dumps(s, allow_nan=False)  # strict JSON: no NaN
+    table = per_kind_table(s)
+    assert "| bump | 3 | 1 | 33.3% |" in table and table.splitlines()[-1].startswith("| all | 6 |")
 
 
 def test_rows_csv_round_trips_floats_exactly(tmp_path):
     rows = [{"index": 0, "x": 0.1 + 0.2, "y": float("nan"), "ok": True, "kind": "flat"}]
-    batch.write_rows_csv(rows, tmp_path / "rows.csv")
+    write_rows_csv(rows, tmp_path / "rows.csv")
     (back,) = list(csv.DictReader(open(tmp_path / "rows.csv")))
     assert float(back["x"]) == 0.1 + 0.2 and math.isnan(float(back["y"]))
     assert back["ok"] == "True" and back["kind"] == "flat"
+    w = RowsWriter(tmp_path / "stream.csv")
+    w(rows)
+    w([{**rows[0], "index": 1}])
+    w.close()
+    back = list(csv.DictReader(open(tmp_path / "stream.csv")))
+    assert [int(r["index"]) for r in back] == [0, 1] and float(back[1]["x"]) == 0.1 + 0.2
 
 
 # ----------------------------------------------------------------------------- rollouts (slow)
 
 
+@pytest.fixture(scope="module")
+def cache():
+    return ProgramCache()
+
+
+@pytest.fixture(scope="module")
+def run4(cache):
+    return evaluate(CFG, cache=cache, progress=False)
+
+
 @pytest.mark.slow
-def test_nan_env_is_flagged_and_isolated(specs, rows4):
-    rows, _ = rows4
-    bad = list(specs)
-    bad[1] = dataclasses.replace(bad[1], q0=np.full(7, np.nan, np.float32))
-    rows_bad, _ = batch.run_envs(bad, chunk_size=4, **RUN)
+def test_rows_have_every_column_and_no_failure(run4):
+    rows, summary = run4
+    assert [r["index"] for r in rows] == list(range(N_ENVS))
+    cols = set(rows[0])
+    assert all(set(r) == cols for r in rows)
+    assert set(metrics.METRIC_NAMES) <= cols and set(metrics.LEDGER_NAMES) <= cols
+    assert {"alignment_mean_deg", "tank_force_crossed", "failure_reason", "q0_j7_rad"} <= cols
+    for r in rows:
+        assert not r["setup_failed"] and not r["failed"] and r["ok_no_failure"], r
+        assert r["failure_reason"] == ("" if r["success"] else r["failure_reason"])
+        assert r["duration_s"] == pytest.approx(DURATION_S)
+    t = summary["timing"]
+    assert t["env_steps"] == N_ENVS * round(DURATION_S / 1e-3)
+    assert t["n_chunks"] == 1 and t["n_padded"] == 0 and t["n_chunks_crashed"] == 0
+    assert t["env_steps_per_s"] > 0 and t["device_env_steps_per_s"] > 0
+    assert summary["counts"]["n_nonfinite"] == 0
+
+
+@pytest.mark.slow
+def test_same_rows_run_to_run_with_padding_and_at_other_positions(cache, run4):
+    rows, _ = run4
+    again, s2 = evaluate(CFG, cache=cache, progress=False)
+    assert s2["timing"]["compile_wall_s"] == 0.0, "the compiled programs are reused"
+    assert [_diff(a, b) for a, b in zip(again, rows, strict=True)] == [{}] * N_ENVS
+    # Envs 2, 0, 1 in one chunk of 4 (one padding env, dropped): the same program, other
+    # positions and neighbours, bit for bit.
+    part, sp = evaluate(CFG, indices=np.asarray([2, 0, 1]), cache=cache, progress=False)
+    assert sp["timing"]["n_padded"] == 1 and [r["index"] for r in part] == [0, 1, 2]
+    assert [_diff(a, b) for a, b in zip(part, rows[:3], strict=True)] == [{}] * 3
+
+
+@pytest.fixture(scope="module")
+def envs4(cache):
+    """The 4 environments of CFG, prepared on the host side (for evaluate_envs)."""
+    make = jax.jit(lambda i: make_envs(cache.model(), jnp.uint32(SEED), i))
+    return jax.device_get(make(jnp.arange(N_ENVS)))
+
+
+@pytest.mark.slow
+def test_nan_env_is_flagged_and_isolated(cache, run4, envs4):
+    rows, _ = run4
+    clean, _ = evaluate_envs(envs4, CFG, cache=cache, progress=False)
+    for a, b in zip(clean, rows, strict=True):  # the same environments through evaluate
+        assert _diff(a, b, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL) == {}
+    bad = envs4.replace(q0=envs4.q0.copy())
+    bad.q0[1] = np.nan
+    rows_bad, s = evaluate_envs(bad, CFG, cache=cache, progress=False)
     r = rows_bad[1]
     assert r["failed"] and r["fail_step"] == 0
-    assert not r["ok_no_failure"] and not r["success"]
+    assert not r["ok_no_failure"] and not r["success"] and r["failure_reason"].startswith("failed")
+    assert s["counts"]["n_chunk_crashed"] == 0 and s["counts"]["n_failed"] == 1
     for i in (0, 2, 3):
-        assert _diff(rows_bad[i], rows[i]) == {}, f"env {i} changed by its NaN neighbour"
-    assert not any(x["failed"] for x in rows), "the clean batch has no failure"
+        assert _diff(rows_bad[i], clean[i]) == {}, f"env {i} changed by its NaN neighbour"
 
 
 @pytest.mark.slow
-def test_same_seeds_same_rows_run_to_run_and_with_padding(specs, rows4):
-    rows, timing = rows4
-    again, t2 = batch.run_envs(specs, chunk_size=4, **RUN)
-    assert t2["compile_s"] == 0.0, "the compiled chunk is reused"
-    assert [_diff(a, b) for a, b in zip(again, rows, strict=True)] == [{}] * N_ENVS
-    padded, tp = batch.run_envs(specs[:3], chunk_size=4, **RUN)  # one padding env, dropped
-    assert tp["n_padded"] == 1 and [r["index"] for r in padded] == [0, 1, 2]
-    assert [_diff(a, b) for a, b in zip(padded, rows[:3], strict=True)] == [{}] * 3
-    assert timing["env_steps"] == N_ENVS * round(DURATION_S / 1e-3)
-
-
-@pytest.mark.slow
-def test_chunk_sizes_2_and_4_agree(specs, rows4):
-    rows, _ = rows4
-    rows2, t2 = batch.run_envs(specs, chunk_size=2, **RUN)
-    assert t2["n_chunks"] == 2
+def test_chunk_sizes_2_and_4_agree(cache, run4):
+    rows, _ = run4
+    rows2, s2 = evaluate(dataclasses.replace(CFG, chunk_size=2), cache=cache, progress=False)
+    assert s2["timing"]["n_chunks"] == 2
     for a, b in zip(rows2, rows, strict=True):
-        inputs = {k: v for k, v in a.items() if k.startswith(("surf_", "start_", "key_"))}
-        assert _diff(inputs, {k: b[k] for k in inputs}) == {}, "inputs are chunk-independent"
+        inputs = {k: v for k, v in a.items() if k.startswith(("surf_", "start_", "key_", "kind"))}
+        assert _diff(inputs, {k: b[k] for k in inputs}, 0.0, 1e-6) == {}, "inputs: chunk-free"
         assert _diff(a, b, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL) == {}
+
+
+@pytest.mark.slow
+def test_unreachable_start_is_a_flagged_row_others_unaffected(cache, envs4):
+    """The same 4 surfaces and starts twice in one batch (indices 0-3 and 4-7), the second
+    time with env 6's start out of reach: its row is flagged with the reason, it has no
+    metrics, and the three others equal their twins bit for bit (one program)."""
+    starts = [
+        experiment.StartPose(xy_s=(float(envs4.start_x_m[i]), float(envs4.start_y_m[i])),
+                             clearance_m=float(envs4.start_clearance_m[i]),
+                             tilt_deg=float(envs4.start_tilt_deg[i]))
+        for i in range(N_ENVS)
+    ]  # fmt: skip
+    starts = [*starts, *starts]
+    starts[6] = experiment.StartPose(xy_s=(0.6, 0.0))  # 1.15 m from the base
+    two = jax.tree.map(lambda a: np.concatenate([a, a]), envs4.surface)
+    keys = np.concatenate([envs4.key, envs4.key])
+    e = envs_from_surfaces(cache.model(), two, starts, keys, index=np.arange(8))
+    got, s = evaluate_envs(e, CFG, cache=cache, progress=False)
+    r = got[6]
+    assert r["setup_failed"] and r["setup_error"] == "ik_not_converged"
+    assert r["failure_reason"] == "setup:ik_not_converged" and not r["success"]
+    assert math.isnan(r["force_mae_n"]) and r["ik_pos_err_m"] > 0.1
+    assert s["counts"]["n_setup_failed"] == 1
+    assert s["counts"]["setup_reasons"] == {"ik_not_converged": 1}
+    for i in (0, 1, 3):
+        assert _diff(got[4 + i], got[i], skip=("index",)) == {}, f"env {i}"
+
+
+@pytest.mark.slow
+def test_rows_match_todays_path_on_the_same_surfaces_and_starts(cache, run4, envs4):
+    """Today's path on the same surfaces and start poses: q0 from the C IK
+    (`experiment.start_configuration`), the rollout, the numpy metrics per environment. The
+    device metrics of those very trajectories equal the numpy ones (float32 tolerance), and
+    the batch rows (batched IK, device metrics) match them within the cross-program
+    tolerances."""
+    rows, _ = run4
+    envs = envs4
+    scenes = []
+    for i in range(N_ENVS):
+        s = jax.tree.map(lambda a, i=i: np.asarray(a)[i], envs.surface)
+        st = experiment.StartPose(
+            xy_s=(float(envs.start_x_m[i]), float(envs.start_y_m[i])),
+            clearance_m=float(envs.start_clearance_m[i]), tilt_deg=float(envs.start_tilt_deg[i]),
+        )  # fmt: skip
+        q0 = experiment.start_configuration(experiment.model_for(s), s, st)
+        obs = sensing.observer_params(noise_std_nm=CFG.observer_noise_nm)
+        scenes.append(rollout.Scene(surface=s, q0=np.asarray(q0, np.float32), observer=obs))
+    scene = jax.tree.map(lambda *a: np.stack([np.asarray(x) for x in a]), *scenes)
+    m, loop = cache.model(), CFG.loop_config()
+    fn = jax.jit(jax.vmap(
+        lambda p, s, k: rollout.rollout(p, s, paper_policy(), k, model=m, config=loop),
+        in_axes=(None, 0, 0),
+    ))  # fmt: skip
+    traj = jax.device_get(fn(make_params(), scene, envs.key))
+    dev = jax.device_get(jax.jit(jax.vmap(metrics.trajectory_metrics_jax))(traj))
+    for i in range(N_ENVS):
+        tr = rollout.Trajectory(**{k: np.asarray(v)[i] for k, v in vars(traj).items()})
+        today = metrics.flat_metrics(metrics.trajectory_metrics(tr))
+        today.pop("failed")
+        same = {k: float(dev[k][i]) for k in today}
+        assert _diff(same, today, 1e-4, 1e-4) == {}, "device vs numpy metrics"
+        new = {k: rows[i][k] for k in today}
+        assert _diff(new, today, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL) == {}, f"env {i}"
 
 
 @pytest.fixture(scope="module")
@@ -301,28 +343,37 @@ def cli_run(tmp_path_factory):
     return out, proc
 
 
+def test_cli_rejects_workers_with_a_clear_error(tmp_path):
+    cmd = [sys.executable, str(ROOT / "experiments" / "batch_eval.py"), "--n", "2", "--out",
+           str(tmp_path), "--workers", "2"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert proc.returncode == 2 and "--workers is gone" in proc.stderr
+
+
 @pytest.mark.slow
 def test_cli_writes_its_files(cli_run):
     out, proc = cli_run
-    for name in ("rows.csv", "summary.json", "dist_force_mae.png", "dist_motion_mae.png",
-                 "dist_alignment_error.png", "dist_contact_loss.png", "dist_success_by_kind.png"):  # fmt: skip
+    for name in ("rows.csv", "summary.json", "summary.md", "dist_force_mae.png",
+                 "dist_motion_mae.png", "dist_alignment_error.png", "dist_contact_loss.png",
+                 "dist_tank_margin.png", "dist_success_by_kind.png"):  # fmt: skip
         assert (out / name).stat().st_size > 0, name
     summary = json.loads((out / "summary.json").read_text())
     assert summary["counts"]["n"] == 3
     assert len(summary["timing"]["devices"]) == 2
     assert summary["timing"]["chunk_size"] == 4 and summary["timing"]["n_padded"] == 1
     assert summary["timing"]["env_steps_per_s"] > 0
-    assert "wrote" in proc.stdout
+    assert "wrote" in proc.stdout and "| all | 3 |" in proc.stdout
 
 
 @pytest.mark.slow
-def test_sharding_over_2_devices_matches_one_device(cli_run, rows4):
+def test_sharding_over_2_devices_matches_one_device(cli_run, run4):
     """Per-device width 2 (chunk 4 over 2 devices) vs width 4 on one device: within the
     cross-width tolerance; flags and integers equal."""
     out, _ = cli_run
-    rows, _ = rows4
+    rows, _ = run4
     got = list(csv.DictReader(open(out / "rows.csv")))
-    assert [int(r["index"]) for r in got] == [0, 1, 2]
+    assert sorted(int(r["index"]) for r in got) == [0, 1, 2]
+    got.sort(key=lambda r: int(r["index"]))
     for g, want in zip(got, rows[:3], strict=True):
         parsed = {}
         for k, v in want.items():
@@ -335,16 +386,3 @@ def test_sharding_over_2_devices_matches_one_device(cli_run, rows4):
             else:
                 parsed[k] = g[k]
         assert _diff(parsed, want, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL) == {}
-
-
-@pytest.mark.slow
-def test_worker_processes_prepare_the_same_envs(specs):
-    """Specs prepared by 2 spawned workers equal the in-process ones, in order."""
-    with batch.env_specs(N_ENVS, SEED, workers=2) as it:
-        got = list(it)
-    for a, b in zip(got, specs, strict=True):
-        assert (a.index, a.kind, a.start) == (b.index, b.kind, b.start)
-        np.testing.assert_array_equal(a.key, b.key)
-        np.testing.assert_array_equal(a.q0, b.q0)
-        for f in batch.SURFACE_FIELDS:
-            assert getattr(a.surface, f) == getattr(b.surface, f)

@@ -1,0 +1,54 @@
+"""Batched evaluation: N random curvatures, one row of the paper's metrics per environment.
+
+    from vaufic_jax import batch
+    rows, summary = batch.evaluate(batch.BatchConfig(n=256, seed=0, vision="oracle"))
+
+Environment i depends on (seed, i) alone; environments are prepared on the device in batched
+JAX (surfaces, IK, start checks: `environments`), rolled out in sharded chunks that overlap
+with preparation and row building (`running`), with metrics, the tanks' ledger and the
+success reasons computed on the device (`checks`), and reported as rows, a summary, CSV and
+plots (`reporting`). Settings are one validated `BatchConfig` (`config`).
+"""
+
+from .checks import REASONS
+from .config import (
+    DEFAULT_OBSERVER_NOISE_NM,
+    BatchConfig,
+    BatchConfigError,
+    StartJitter,
+    SuccessCriteria,
+    round_chunk,
+)
+from .environments import SETUP_REASONS, EnvBatch, envs_from_surfaces, make_envs
+from .reporting import (
+    RowsWriter,
+    metric_columns,
+    per_kind_table,
+    plot_distributions,
+    summarize,
+    write_rows_csv,
+)
+from .running import ProgramCache, evaluate, evaluate_envs
+
+__all__ = [
+    "DEFAULT_OBSERVER_NOISE_NM",
+    "REASONS",
+    "SETUP_REASONS",
+    "BatchConfig",
+    "BatchConfigError",
+    "EnvBatch",
+    "ProgramCache",
+    "RowsWriter",
+    "StartJitter",
+    "SuccessCriteria",
+    "envs_from_surfaces",
+    "evaluate",
+    "evaluate_envs",
+    "make_envs",
+    "metric_columns",
+    "per_kind_table",
+    "plot_distributions",
+    "round_chunk",
+    "summarize",
+    "write_rows_csv",
+]

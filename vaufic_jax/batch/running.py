@@ -1,0 +1,356 @@
+"""Running a batched evaluation: chunks, sharding, compiled programs, host/device overlap.
+
+Two programs, compiled ahead of time (both at once, in two threads) and kept in a
+`ProgramCache` (an object the caller owns; no module globals):
+    prepare(seed, indices (c,)) -> EnvBatch              environments.make_envs
+    run(params, observer, limits, envs) -> {name: (c,)}   rollout + checks.device_row
+Neither leaves the device in between: the trajectories (c x n_rec x ~66 floats) live only
+inside `run`, and what comes back per chunk is its rows' few hundred bytes per environment.
+
+Chunks: the indices are cut into chunks of `chunk_size` (the last one padded with copies of
+its last index, so there is one compile; padding rows are dropped). Each chunk's leading axis
+is sharded over a 1-D `jax.sharding.Mesh` of the devices (`NamedSharding(P("batch"))`), so
+the same code runs on one device, on virtual CPU devices and on several GPUs.
+
+Overlap: one dispatch thread calls prepare and run for chunk after chunk (on GPU a call
+blocks while it runs, the MJX solver's while loops wait on the device; on CPU it returns at
+once), a waiter thread notes when each chunk is ready, and the calling thread turns ready
+chunks into rows. At most `pipeline_depth` chunks are dispatched and not yet collected, so
+while chunk k runs, chunk k + 1 is already queued behind it and chunk k - 1's rows are being
+built: the device does not wait for the host (`timing["device_idle_s"]` measures it).
+
+Determinism: one compiled program (same chunk size and devices) gives bit-identical rows run
+to run, with or without a failing neighbour, with or without padding. Another chunk size or
+device count is another XLA program whose float32 rounding differs by an ulp from the first
+step; the contact dynamics amplify it (measured: ~6e-4 relative on the metrics after 0.3 s),
+so rows then agree to float tolerance, not bit for bit.
+"""
+
+from __future__ import annotations
+
+import collections
+import concurrent.futures
+import dataclasses
+import time
+from collections.abc import Callable, Hashable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
+from mujoco import mjx
+
+from vaufic_jax import robot, rollout, sensing
+from vaufic_jax.policy import paper_policy
+
+from . import checks, environments, reporting
+from .config import BatchConfig, BatchConfigError
+
+BATCH_AXIS = "batch"
+
+
+class ProgramCache:
+    """Compiled programs of batched evaluation, keyed by everything they depend on (settings,
+    devices, chunk size), and the one MJX model every scene shares. Pass the same cache to
+    several `evaluate` calls to compile once; `evaluate` makes a fresh one when given none."""
+
+    def __init__(self) -> None:
+        self._programs: dict[Hashable, jax.stages.Compiled] = {}
+        self._model: mjx.Model | None = None
+
+    def model(self) -> mjx.Model:
+        """The MJX model of the wiping scene (its height field is replaced per scene)."""
+        if self._model is None:
+            self._model = rollout.put_model(robot.load_model())
+        return self._model
+
+    def get(self, key: Hashable, lower: Callable[[], Any]) -> tuple[jax.stages.Compiled, float]:
+        """(compiled program, compile seconds: 0 when cached); lower() -> jax Lowered."""
+        if key in self._programs:
+            return self._programs[key], 0.0
+        t0 = time.perf_counter()
+        compiled = lower().compile()
+        self._programs[key] = compiled
+        return compiled, time.perf_counter() - t0
+
+    def __len__(self) -> int:
+        return len(self._programs)
+
+
+def shardings(devices: tuple[jax.Device, ...]) -> tuple[NamedSharding, NamedSharding]:
+    """(batch sharding: leading axis over the devices, replicated sharding)."""
+    mesh = Mesh(np.asarray(devices), (BATCH_AXIS,))
+    return NamedSharding(mesh, P(BATCH_AXIS)), NamedSharding(mesh, P())
+
+
+def _prepare_program(cache: ProgramCache, config: BatchConfig, size: int):
+    devices = config.resolved_devices()
+    key = ("prepare", tuple(config.kinds), config.start_jitter, config.resample_attempts,
+           devices, size)  # fmt: skip
+    m = cache.model()
+    batch, repl = shardings(devices)
+
+    def prepare(seed, indices):
+        return environments.make_envs(
+            m, seed, indices, kinds=tuple(config.kinds), start_jitter=config.start_jitter,
+            resample_attempts=config.resample_attempts,
+        )  # fmt: skip
+
+    fn = jax.jit(prepare, in_shardings=(repl, batch), out_shardings=batch)
+    args = (jax.ShapeDtypeStruct((), jnp.uint32), jax.ShapeDtypeStruct((size,), jnp.int32))
+    return key, lambda: fn.lower(*args)
+
+
+def _run_program(cache: ProgramCache, config: BatchConfig, size: int, env_shapes, arg_shapes):
+    devices = config.resolved_devices()
+    loop = config.loop_config()
+    key = ("run", loop, devices, size)
+    m = cache.model()
+    policy = paper_policy()
+    batch, repl = shardings(devices)
+
+    def one(params, observer, lim, env):
+        scene = rollout.Scene(surface=env.surface, q0=env.q0, observer=observer)
+        traj = rollout.rollout(params, scene, policy, env.key, model=m, config=loop)
+        return checks.device_row(traj, lim)
+
+    fn = jax.jit(
+        jax.vmap(one, in_axes=(None, None, None, 0)),
+        in_shardings=(repl, repl, repl, batch),
+        out_shardings=batch,
+    )
+    return key, lambda: fn.lower(*arg_shapes, env_shapes)
+
+
+def _shapes(tree):
+    return jax.tree.map(lambda a: jax.ShapeDtypeStruct(np.shape(a), np.asarray(a).dtype), tree)
+
+
+@dataclasses.dataclass
+class _Chunk:
+    number: int
+    indices: np.ndarray  # (count,) the environments it evaluates (before padding)
+    inputs: Any  # what `dispatch` needs for it
+    t_dispatch: float = 0.0
+    t_dispatched: float = 0.0
+    t_ready: float = 0.0
+
+
+def _pad(a: np.ndarray, size: int) -> np.ndarray:
+    return np.concatenate([a, np.repeat(a[-1:], size - len(a), axis=0)]) if len(a) < size else a
+
+
+class _Programs:
+    """The compiled prepare/run pair and their replicated arguments for one config."""
+
+    def __init__(self, config: BatchConfig, cache: ProgramCache, *, prepare: bool) -> None:
+        self.config = config
+        self.size = config.rounded_chunk()
+        self.devices = config.resolved_devices()
+        self.batch_sh, repl = shardings(self.devices)
+        params = config.controller_params()
+        observer = sensing.observer_params(noise_std_nm=config.observer_noise_nm)
+        lim = checks.limits(config.criteria, params)
+        self.args = jax.device_put((params, observer, lim), repl)
+        t0 = time.perf_counter()
+        prep_key, prep_lower = _prepare_program(cache, config, self.size)
+        env_shapes = jax.eval_shape(
+            lambda: environments.make_envs(
+                cache.model(), jnp.uint32(0), jnp.zeros(self.size, jnp.int32),
+                kinds=tuple(config.kinds), start_jitter=config.start_jitter,
+            )
+        )  # fmt: skip
+        run_key, run_lower = _run_program(cache, config, self.size, env_shapes, _shapes(self.args))
+        jobs = {"run": (run_key, run_lower)}
+        if prepare:
+            jobs["prepare"] = (prep_key, prep_lower)
+        with concurrent.futures.ThreadPoolExecutor(len(jobs)) as pool:
+            futs = {k: pool.submit(cache.get, *v) for k, v in jobs.items()}
+            done = {k: f.result() for k, f in futs.items()}
+        self.run = done["run"][0]
+        self.prepare = done["prepare"][0] if prepare else None
+        self.compile_s = {f"compile_{k}_s": v[1] for k, v in done.items()}
+        self.compile_wall_s = time.perf_counter() - t0 if any(v[1] for v in done.values()) else 0.0
+
+
+def _pipeline(
+    programs: _Programs,
+    chunks: list[_Chunk],
+    dispatch: Callable[[_Chunk], tuple[Any, Any]],
+    *,
+    total: int,
+    progress: bool,
+    on_rows: Callable[[list[dict[str, Any]]], None] | None,
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Dispatch chunks on one thread, wait for them on another, build rows here (module doc)."""
+    from tqdm import tqdm
+
+    cfg = programs.config
+    n_steps = cfg.loop_config().n_steps
+    depth = cfg.pipeline_depth
+    bar = tqdm(total=total, unit="env", disable=not progress,
+               desc=f"batch ({cfg.vision}, {len(programs.devices)} dev)")  # fmt: skip
+    rows: list[dict[str, Any]] = []
+    timing = {"host_rows_s": 0.0, "n_chunks": len(chunks), "n_chunks_crashed": 0,
+              "n_padded": 0}  # fmt: skip
+
+    def dispatch_timed(ch: _Chunk):
+        ch.t_dispatch = time.perf_counter()
+        out = dispatch(ch)
+        ch.t_dispatched = time.perf_counter()
+        return out
+
+    def wait(fut):
+        out = jax.block_until_ready(fut.result())
+        return out, time.perf_counter()
+
+    inflight: collections.deque = collections.deque()
+    t_loop = time.perf_counter()
+    with (
+        concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="batch-dispatch") as dpool,
+        concurrent.futures.ThreadPoolExecutor(1, thread_name_prefix="batch-wait") as wpool,
+    ):
+
+        def collect() -> None:
+            ch, wfut = inflight.popleft()
+            try:
+                out, ch.t_ready = wfut.result()
+                envs_np, out_np = jax.device_get(out)
+                t0 = time.perf_counter()
+                new = reporting.chunk_rows(envs_np, out_np, len(ch.indices), cfg)
+            except Exception as e:  # a crashed chunk: its environments become flagged rows
+                ch.t_ready = time.perf_counter()
+                timing["n_chunks_crashed"] += 1
+                t0 = time.perf_counter()
+                new = reporting.crashed_rows(ch.indices, cfg, f"{type(e).__name__}: {e}")
+            timing["host_rows_s"] += time.perf_counter() - t0
+            rows.extend(new)
+            if on_rows is not None:
+                on_rows(new)
+            bar.update(len(new))
+
+        for ch in chunks:
+            timing["n_padded"] += programs.size - len(ch.indices)
+            dfut = dpool.submit(dispatch_timed, ch)
+            inflight.append((ch, wpool.submit(wait, dfut)))
+            if len(inflight) >= depth:
+                collect()
+        while inflight:
+            collect()
+    bar.close()
+    run_s = time.perf_counter() - t_loop
+
+    # Device busy time: chunk k runs from when it was dispatched or chunk k - 1 was ready,
+    # whichever is later, until it is ready; a gap between the two is the device idle.
+    busy = idle = 0.0
+    prev_ready = None
+    for ch in chunks:
+        start = ch.t_dispatch if prev_ready is None else max(ch.t_dispatch, prev_ready)
+        if prev_ready is not None:
+            idle += max(0.0, ch.t_dispatch - prev_ready)
+        busy += max(0.0, ch.t_ready - start)
+        prev_ready = ch.t_ready
+    n_run = sum(not r["setup_failed"] and not r["chunk_crashed"] for r in rows)
+    computed = len(chunks) * programs.size * n_steps  # padding and setup failures included
+    rows.sort(key=lambda r: r["index"])
+    timing.update(
+        run_s=run_s,
+        device_busy_s=busy,
+        device_idle_s=idle,
+        n_steps=n_steps,
+        chunk_size=programs.size,
+        devices=[str(d) for d in programs.devices],
+        env_steps=n_run * n_steps,
+        computed_env_steps=computed,
+        # End to end: useful env-steps over the wall time of the loop (compile excluded, all
+        # host work, preparation and metrics included).
+        env_steps_per_s=n_run * n_steps / run_s if n_run and run_s > 0 else None,
+        device_env_steps_per_s=computed / busy if busy > 0 else None,
+    )
+    if timing["env_steps_per_s"] and timing["device_env_steps_per_s"]:
+        timing["end_to_end_fraction"] = timing["env_steps_per_s"] / timing["device_env_steps_per_s"]
+    return rows, timing
+
+
+def _check_indices(indices, n: int | None) -> np.ndarray:
+    idx = np.arange(n) if indices is None else np.asarray(indices)
+    if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
+        raise BatchConfigError(f"indices must be a non-empty 1-D integer array, got {indices!r}")
+    if idx.min() < 0 or idx.max() >= 2**31 or len(np.unique(idx)) != idx.size:
+        raise BatchConfigError("indices must be distinct and in [0, 2**31)")
+    return idx.astype(np.int32)
+
+
+def evaluate(
+    config: BatchConfig,
+    *,
+    indices: np.ndarray | None = None,
+    cache: ProgramCache | None = None,
+    progress: bool = True,
+    on_rows: Callable[[list[dict[str, Any]]], None] | None = None,
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """Evaluate the loop on environments 0 .. config.n - 1 of config.seed (or `indices`):
+    (rows sorted by index, summary). Environments are prepared on the device, chunk by chunk,
+    overlapped with the rollouts (module doc). on_rows(rows) is called as each chunk's rows
+    are ready (to write them as they come). Raises BatchConfigError before compiling."""
+    t0 = time.perf_counter()
+    config.validate()
+    idx = _check_indices(indices, config.n)
+    cache = ProgramCache() if cache is None else cache
+    programs = _Programs(config, cache, prepare=True)
+    size = programs.size
+    seed = jax.device_put(jnp.uint32(config.seed), shardings(programs.devices)[1])
+    chunks = [
+        _Chunk(k, idx[i : i + size], _pad(idx[i : i + size], size))
+        for k, i in enumerate(range(0, len(idx), size))
+    ]
+
+    def dispatch(ch: _Chunk):
+        envs = programs.prepare(seed, jax.device_put(ch.inputs, programs.batch_sh))
+        return envs, programs.run(*programs.args, envs)
+
+    rows, timing = _pipeline(
+        programs, chunks, dispatch, total=len(idx), progress=progress, on_rows=on_rows
+    )
+    timing.update(programs.compile_s, compile_wall_s=programs.compile_wall_s)
+    timing["wall_s"] = time.perf_counter() - t0
+    settings = config.to_json()
+    if indices is not None:
+        settings["indices"] = "given"
+    return rows, reporting.summarize(rows, settings=settings, timing=timing)
+
+
+def evaluate_envs(
+    envs: environments.EnvBatch,
+    config: BatchConfig,
+    *,
+    cache: ProgramCache | None = None,
+    progress: bool = True,
+    on_rows: Callable[[list[dict[str, Any]]], None] | None = None,
+) -> tuple[list[dict[str, Any]], dict[str, Any]]:
+    """`evaluate` on given environments (e.g. `environments.envs_from_surfaces`): the same
+    run program, chunks and rows; config.n, seed, kinds and jitter are not used."""
+    t0 = time.perf_counter()
+    config.validate()
+    host = jax.device_get(envs)
+    idx = _check_indices(np.asarray(host.index), None)
+    cache = ProgramCache() if cache is None else cache
+    programs = _Programs(config, cache, prepare=False)
+    size = programs.size
+    chunks = []
+    for k, i in enumerate(range(0, len(idx), size)):
+        part = jax.tree.map(lambda a, i=i: _pad(np.asarray(a)[i : i + size], size), host)
+        chunks.append(_Chunk(k, idx[i : i + size], part))
+
+    def dispatch(ch: _Chunk):
+        e = jax.device_put(ch.inputs, programs.batch_sh)
+        return e, programs.run(*programs.args, e)
+
+    rows, timing = _pipeline(
+        programs, chunks, dispatch, total=len(idx), progress=progress, on_rows=on_rows
+    )
+    timing.update(programs.compile_s, compile_wall_s=programs.compile_wall_s)
+    timing["wall_s"] = time.perf_counter() - t0
+    return rows, reporting.summarize(rows, settings=config.to_json(), timing=timing)
