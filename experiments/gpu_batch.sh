@@ -1,0 +1,70 @@
+#!/usr/bin/env bash
+# Issue 15's GPU runs: 10,000 curvatures x 20 s in one command, and the loop's throughput and
+# profile at the best batch. For the lent device machine (one H100: jax 0.11.2 CUDA on Python
+# 3.12, no mujoco, no network), from the repository root.
+#
+# Here, with network, once (about 32 MB of cp312 wheels into .whl/, git-ignored locally):
+#   echo /.whl/ >> .git/info/exclude
+#   bash experiments/gpu_batch.sh wheels
+# There (carry .whl; results under $OUT, at most 8 files come back):
+#   bash experiments/gpu_batch.sh install                      # mujoco wheels + this package
+#   bash experiments/gpu_batch.sh batch10k "$OUT/batch_10k"     # 10,000 curvatures, oracle vision
+#   bash experiments/gpu_batch.sh throughput "$OUT/bench"       # benchmark.py sweep + profile
+#   bash experiments/gpu_batch.sh trace "$OUT/trace"            # XLA profile of one batch run
+# Each run prints its own wall time; batch10k's summary.json holds compile, run, device busy
+# and idle times and both rates (end to end, and on the device).
+set -euo pipefail
+cmd="${1:?usage: gpu_batch.sh wheels|install|batch10k DIR|throughput DIR|trace DIR}"
+export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
+# On the lent machines: keep NVLink multicast off (KINDS.md).
+export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
+site=/tmp/site
+
+case "$cmd" in
+  wheels)
+    python3 -m pip download --no-deps --only-binary=:all: --python-version 3.12 \
+      --implementation cp --platform manylinux_2_28_x86_64 --platform manylinux_2_27_x86_64 \
+      --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
+      --platform manylinux1_x86_64 -d .whl \
+      mujoco==4.0.1 mujoco-core==4.0.1 mujoco-studio==4.0.1 mujoco-studio-wasm==4.0.1 \
+      mujoco-mjx==3.17.0 glfw pyopengl trimesh
+    du -sh .whl
+    ;;
+  install)
+    python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
+      --target "$site" .whl/*.whl
+    # The package itself (vaufic_jax.scenes lives in scenes/: a plain PYTHONPATH misses it).
+    python3 -m pip install -q --no-index --no-deps --no-build-isolation --no-cache-dir \
+      --target "$site" .
+    PYTHONPATH="$site" python3 -c "import jax, mujoco, vaufic_jax.batch; print(jax.devices(), mujoco.__version__)"
+    ;;
+  batch10k)
+    out="${2:?output folder}"
+    # One chunk of 10,000 (auto: up to 16,384 per GPU); the device's rate grows with the batch.
+    PYTHONPATH="$site" python3 experiments/batch_eval.py --n 10000 --vision oracle \
+      --duration 20 --seed 0 --out "$out" --no-progress 2>&1 | tee "$out.log"
+    # What comes back: at most 8 files of 16 MB (rows.csv of 10,000 rows is ~25 MB).
+    gzip -f "$out/rows.csv"
+    (cd "$out" && tar -czf plots.tgz dist_*.png && rm dist_*.png)
+    ;;
+  throughput)
+    out="${2:?output folder}"
+    # The whole loop at growing batches (2 s simulated each: past the first contact), and the
+    # profile at the best batch (mjx.step alone vs the loop, in contact and free).
+    PYTHONPATH="$site" python3 experiments/benchmark.py --out "$out" \
+      --batches 4096,16384,32768,65536,131072 --duration 2 --repeats 1 2>&1 | tee "$out.log"
+    ;;
+  trace)
+    out="${2:?output folder}"
+    # An XLA trace (TensorBoard / XProf: kernels, their times, host gaps) of a 16,384-env
+    # chunk of 1 s: what limits the loop on the device.
+    PYTHONPATH="$site" python3 experiments/batch_eval.py --n 16384 --vision oracle \
+      --duration 1 --seed 0 --out "$out" --no-progress --profile "$out/xla_trace" 2>&1 \
+      | tee "$out.log"
+    tar -C "$out" -czf "$out/xla_trace.tgz" xla_trace && rm -rf "$out/xla_trace"
+    ;;
+  *)
+    echo "unknown command $cmd" >&2
+    exit 2
+    ;;
+esac
