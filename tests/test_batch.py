@@ -52,6 +52,7 @@ from vaufic_jax.batch import (
     summarize,
     write_rows_csv,
 )
+from vaufic_jax.batch.config import auto_chunk
 from vaufic_jax.batch.reporting import RowsWriter
 from vaufic_jax.controller import make_params
 from vaufic_jax.policy import paper_policy
@@ -119,6 +120,15 @@ def test_chunk_rounded_up_to_device_multiple(chunk, devices, want):
         round_chunk(0, devices)
 
 
+@pytest.mark.parametrize(
+    ("n", "devices", "platform", "want"),
+    [(10_000, 1, "gpu", 10_000), (40_000, 1, "gpu", 13_334), (256, 1, "cpu", 64),
+     (100, 1, "cpu", 50), (3, 2, "cpu", 4), (5, 4, "gpu", 8)],
+)  # fmt: skip
+def test_auto_chunk_is_few_even_chunks(n, devices, platform, want):
+    assert auto_chunk(n, devices, platform) == want
+
+
 def test_config_is_data():
     cfg = CFG.validate()
     j = cfg.to_json()
@@ -126,6 +136,7 @@ def test_config_is_data():
     json.dumps(j)
     assert cfg.loop_config().n_steps == round(DURATION_S / 1e-3)
     assert cfg.rounded_chunk() == 4
+    assert dataclasses.replace(cfg, chunk_size=None, n=200).rounded_chunk() == 50
 
 
 def _fake_rows():
