@@ -292,6 +292,14 @@ def gradient_0(s: Surface, p_0: jax.Array) -> jax.Array:
     return gradient(s, *_xy_of_p_0(p_0))
 
 
+def height_and_gradient_0(s: Surface, p_0: jax.Array) -> tuple[jax.Array, jax.Array]:
+    """(z of the surface below base-frame p_0 (), (dz/dx, dz/dy) (2,)) in one pass: the
+    contact model's query (not jitted alone: it runs inside the loop's jit)."""
+    xy = jnp.stack(_xy_of_p_0(p_0))
+    h, g = jax.value_and_grad(_height_xy, argnums=1)(s, xy)
+    return P_0_SURFACE[2] + h, g
+
+
 @jax.jit
 def normal_0(s: Surface, p_0: jax.Array) -> jax.Array:
     """Upward unit normal in the base frame below base-frame p_0, shape (3,)."""

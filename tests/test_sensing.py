@@ -12,6 +12,7 @@ from mujoco import mjx
 from vaufic_jax.scenes import grid
 
 from vaufic_jax import robot, sensing
+from vaufic_jax.contact import mujoco_contact
 
 DT_S = 1e-3
 SURFACE_HEIGHT_M = 0.02  # flat height field at this height
@@ -90,7 +91,7 @@ def press(scene):
         )
         out = {
             "f_obs_ee": sensing.f_ext_by_robot_ee(R, J, obs.r),
-            "f_true_0": sensing.contact_wrench_ground_truth(mx, d_next),
+            "f_true_0": mujoco_contact.contact_wrench_ground_truth(mx, d_next),
             "R": R,
             "J": J,
             "qfrc_constraint": d_next.qfrc_constraint,
@@ -138,7 +139,7 @@ def test_ground_truth_matches_c_contact_force(press, mjx_rank_promotion):
     mx, d_end, tr = press
     model = robot.load_model(_flat(SURFACE_HEIGHT_M))
     ids = robot.robot_ids(model)
-    truth = np.asarray(sensing.contact_wrench_ground_truth(mx, d_end))
+    truth = np.asarray(mujoco_contact.contact_wrench_ground_truth(mx, d_end))
     np.testing.assert_allclose(truth, tr["f_true_0"][-1], atol=1e-6)
     dc = mujoco.MjData(model)
     dc.qpos[:], dc.qvel[:], dc.ctrl[:] = tr["qpos"][-1], tr["qvel"][-1], d_end.ctrl

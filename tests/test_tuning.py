@@ -353,7 +353,7 @@ def _f64(tree):
 def _rollout_x64(params, scene, policy, key, *, model, config):
     """rollout.rollout with the loop carry cast to float64 (the observer's state is created
     in float32, which a float64 scan rejects); otherwise the same blocks."""
-    m = rollout._hfield(model, scene.surface)
+    m = rollout.prepare_model(model, scene, config)
     carry = _f64(rollout.init_carry(params, scene, policy, key, m, config))
     block = rollout.make_block(params, scene, policy, key, m, config)
     n_blocks = config.n_steps // config.record_every

@@ -6,12 +6,14 @@ is written for one environment; `jax.vmap` over (params, scene, key) batches it 
 replaces the model's `hfield_data`, the MuJoCo Playground `(model, in_axes)` pattern done
 inside the function). It is a `lax.scan`, so it jits, vmaps and differentiates.
 
-One step (paper_reading.md's data-flow sketch):
+One step:
     fwd_position, fwd_velocity          kinematics, M, collisions, qfrc_bias at q_k, qd_k
     sense                               p, R, J, Lambda; f_ext from the momentum observer
-    vision (every `vision_period_steps`) capture a depth frame, release it `latency` later
+    vision (every `vision_period_steps`) capture a frame, release it `latency` later
     controller.step                     tau_k
-    fwd_actuation, fwd_acceleration, solve, euler     -> q_k+1, qd_k+1 (= mjx.step's work)
+    contact.step                        the contact model's forces, then fwd_actuation,
+                                        fwd_acceleration, solve, euler -> q_k+1, qd_k+1
+                                        (= mjx.step's work) and the true contact wrench
     observer update                     with M_k, qd_k, qd_k+1 and the applied torque
 Splitting mjx.step this way computes the forward pass once per step although the controller
 needs its kinematics before the torques are known.
@@ -22,24 +24,20 @@ and flagged (`Trajectory.failed`); the rest of the batch goes on.
 
 from __future__ import annotations
 
-from typing import Literal
-
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
 from vaufic_jax import robot, sensing
 from vaufic_jax._pytree import pytree_dataclass, static_field
+from vaufic_jax.contact import ContactConfigError, SmoothContactParams, contact_model
 from vaufic_jax.controller import ControllerOptions, ControllerParams, Sensed
 from vaufic_jax.controller import init as controller_init
 from vaufic_jax.controller import step as controller_step
 from vaufic_jax.policy import WipingPolicy
-from vaufic_jax.scenes import grid, surfaces
-from vaufic_jax.vision import pipeline_jax
-from vaufic_jax.vision.camera import CameraIntrinsics
-from vaufic_jax.vision.depth_noise import DepthNoiseParams
-
-VisionMode = Literal["jax", "oracle", "none", "external"]
+from vaufic_jax.scenes import surfaces
+from vaufic_jax.vision.modes import vision_mode
+from vaufic_jax.vision.types import VisionConfigError
 
 
 class LoopConfigError(ValueError):
@@ -50,9 +48,13 @@ class LoopConfigError(ValueError):
 class LoopConfig:
     """Static configuration of the loop (part of the jit cache key).
 
-    vision: "jax" (depth frames cast against the height field, JAX PCA pipeline), "oracle"
-      (the analytic normal under the tool, no camera: for fast batched studies), "none", or
-      "external" (a host pipeline, e.g. Open3D, sets the held output between chunks).
+    vision: a mode of `vision.modes.VISION_MODES`: "jax" (depth frames cast against the
+      height field, JAX PCA pipeline), "oracle" (the analytic normal under the tool, no
+      camera: for fast batched studies), "none", or "external" (a host pipeline, e.g.
+      Open3D, sets the held output between chunks).
+    contact: a model of `contact.CONTACT_MODELS`: "mujoco" (MJX's constraint contact of the
+      pad spheres with the height field) or "smooth" (a penalty contact of the pad face with
+      the analytic surface; `smooth_contact` holds its parameters). docs/contact.md.
     vision_period_steps / vision_latency_steps: the paper's 3 FPS and 300 ms at 1 kHz
       (333 steps = 3.003 FPS). The output a frame gives is held from capture + latency until
       the next frame's release; before the first release theta = l_s = 0.
@@ -76,16 +78,20 @@ class LoopConfig:
     checkpoint: bool = static_field(default=False)
     truncate_steps: int = static_field(default=0)
     options: ControllerOptions = static_field(default=ControllerOptions())
+    contact: str = static_field(default="mujoco")
+    smooth_contact: SmoothContactParams = static_field(default=SmoothContactParams())
 
     @property
     def n_steps(self) -> int:
         return round(self.duration_s / self.dt_s)
 
     def validate(self) -> LoopConfig:
-        if self.vision not in ("jax", "oracle", "none", "external"):
-            raise LoopConfigError(
-                f"vision must be jax, oracle, none or external, got {self.vision!r}"
-            )
+        try:
+            vision_mode(self.vision)
+            contact_model(self.contact)
+            self.smooth_contact.validate()
+        except (VisionConfigError, ContactConfigError) as e:
+            raise LoopConfigError(str(e)) from e
         if not (self.dt_s > 0 and self.duration_s > 0):
             raise LoopConfigError("dt_s and duration_s must be > 0")
         if self.record_every < 1 or self.n_steps % self.record_every:
@@ -178,35 +184,19 @@ def put_model(model) -> mjx.Model:
     return mjx.put_model(model)
 
 
-def _hfield(m: mjx.Model, surface: surfaces.Surface) -> mjx.Model:
-    return m.replace(hfield_data=surfaces.hfield_data(surface).astype(m.hfield_data.dtype))
+def prepare_model(model: mjx.Model, scene: Scene, config: LoopConfig) -> mjx.Model:
+    """The model one environment runs on: `scene.surface`'s heights in `hfield_data` (what
+    the depth camera sees) and the contact model's switches."""
+    m = model.replace(
+        hfield_data=surfaces.hfield_data(scene.surface).astype(model.hfield_data.dtype)
+    )
+    return contact_model(config.contact).prepare(m)
 
 
 def _sense_kinematics(m, d):
     p, R, J, Lam = robot.ee_kinematics_mjx(m, d)
     v = J @ d.qvel[: robot.N_JOINTS]
     return p, R, J, Lam, v
-
-
-def _camera_pose(m, d, ids):
-    return d.site_xpos[ids.camera_site], d.site_xmat[ids.camera_site].reshape(3, 3)
-
-
-def _capture(m, d, scene: Scene, key, config: LoopConfig, ids, k):
-    """One vision frame at the current state: (n_s_0 (3,), l_s (), ok ())."""
-    p_ee = d.site_xpos[ids.ee_site]
-    if config.vision == "oracle":
-        n_up = surfaces.normal_0(scene.surface, p_ee)
-        return -n_up, jnp.zeros(()), jnp.asarray(True)
-    intr = CameraIntrinsics.preset(config.camera_preset)
-    p_cam, R_cam = _camera_pose(m, d, ids)
-    heights = m.hfield_data.reshape(grid.NROW, grid.NCOL) * grid.ELEVATION_M
-    noise = DepthNoiseParams() if config.depth_noise else None
-    depth = pipeline_jax.frame_jax(heights, p_cam, R_cam, intr, noise=noise, key=key)
-    tool_c = R_cam.T @ (p_ee - p_cam)
-    tool_axis_c = R_cam.T @ d.site_xmat[ids.ee_site].reshape(3, 3)[:, 2]
-    out = pipeline_jax.estimate_jax(depth, intr, tool_c, tool_axis_c=tool_axis_c)
-    return R_cam @ out.n_s_c, out.l_s, out.valid > 0.5
 
 
 def init_carry(params, scene: Scene, policy, key, m: mjx.Model, config: LoopConfig) -> _Carry:
@@ -241,12 +231,13 @@ def _env_step(params, scene, policy, key, m, config: LoopConfig, carry: _Carry):
 
     # Vision: capture on the frame clock, release after the latency.
     vis = carry.vis
-    if config.vision in ("jax", "oracle"):
+    capture_frame = vision_mode(config.vision).capture
+    if capture_frame is not None:
         capture = (k % config.vision_period_steps) == 0
         kc = jax.random.fold_in(key, k)
         n_new, l_new, ok_new = jax.lax.cond(
             capture,
-            lambda: _capture(m, d, scene, kc, config, ids, k),
+            lambda: capture_frame(m, d, scene.surface, kc, config, ids),
             lambda: (vis.pending_n_s_0, vis.pending_l_s, vis.pending_ok),
         )
         vis = vis.replace(
@@ -269,11 +260,9 @@ def _env_step(params, scene, policy, key, m, config: LoopConfig, carry: _Carry):
     tau, ctrl, info = controller_step(
         params, carry.ctrl, sensed, policy, dt=dt, options=config.options
     )
-    d = d.replace(ctrl=tau)
-    d = mjx.fwd_actuation(m, d)
-    d = mjx.fwd_acceleration(m, d)
-    d = mjx.solve(m, d)
-    d = mjx.euler(m, d)
+    d, f_true_0 = contact_model(config.contact).step(
+        m, d.replace(ctrl=tau), scene.surface, (p, R, J, v), config.smooth_contact
+    )
 
     M = mjx.full_m(m, d)[: robot.N_JOINTS, : robot.N_JOINTS]
     ko = jax.random.fold_in(jax.random.fold_in(key, k), 1)
@@ -296,7 +285,6 @@ def _env_step(params, scene, policy, key, m, config: LoopConfig, carry: _Carry):
     # depth image on every step: 34x slower with vision="jax").
     new = keep.replace(k=k + 1, failed=failed, fail_step=new.fail_step)
 
-    f_true_0 = sensing.contact_wrench_ground_truth(m, d)
     f_true_ee = jnp.concatenate([R.T @ f_true_0[:3], R.T @ f_true_0[3:]])
     rec = dict(
         t_s=t, q=d0.qpos[: robot.N_JOINTS], p_0_ee=p, R_0_ee=R, p_0_d=info.p_0_d,
@@ -347,10 +335,12 @@ def rollout(
       replaced by `scene.surface`'s, so one model serves every scene of a batch.
     key: PRNG key of this environment's torque-sensor and depth noise.
     """
-    if config.vision == "external":
-        raise LoopConfigError("vision='external' needs a host loop: use rollout_host_vision")
     config.validate()
-    m = _hfield(model, scene.surface)
+    if vision_mode(config.vision).host:
+        raise LoopConfigError(
+            f"vision={config.vision!r} needs a host loop: use rollout_host.rollout_host_vision"
+        )
+    m = prepare_model(model, scene, config)
     carry = init_carry(params, scene, policy, key, m, config)
     block = make_block(params, scene, policy, key, m, config)
     n_blocks = config.n_steps // config.record_every

@@ -27,10 +27,10 @@ from vaufic_jax.rollout import (
     LoopConfig,
     Scene,
     Trajectory,
-    _hfield,
     finish,
     init_carry,
     make_block,
+    prepare_model,
     put_model,
 )
 from vaufic_jax.vision.async_vision import AsyncVisionRunner
@@ -76,7 +76,7 @@ def rollout_host_vision(
     (with `scene.surface`'s heights). Returns the trajectory and the vision statistics."""
     config = dataclasses.replace(config, vision="external").validate()
     dt, every = config.dt_s, config.record_every
-    m = _hfield(put_model(model), scene.surface)
+    m = prepare_model(put_model(model), scene, config)
     n_blocks = config.n_steps // every
     carry = jax.jit(lambda p, s, pol, k: init_carry(p, s, pol, k, m, config))(
         params, scene, policy, key

@@ -21,8 +21,12 @@ Vision: "oracle" is the analytic surface normal under the ee (as `rollout._captu
 oracle mode: normal into the surface, l_s = 0), "none" keeps theta = l_s = 0. A frame is
 captured at k % period == 0 and released at capture + latency.
 
+Contact: "mujoco" is C MuJoCo's collision of the pad spheres with the height field (MJX has
+its own, with 2-3 duplicate contacts per sphere); "smooth" switches MuJoCo's contact off
+(mjDSBL_CONTACT) and applies `numpy_contact`'s wrench (the smooth model written again in
+numpy) as qfrc_applied = J^T w before the step, as `contact.smooth` does in the MJX loop.
+
 Differences from the MJX loop, by design: float64 everywhere (the library runs float32);
-C MuJoCo's height-field collision (MJX has its own, with 2-3 duplicate contacts per sphere);
 torque-sensor noise, when asked for, from numpy's generator (not JAX's stream); a failed
 run (non-finite state, |qd| > 20 rad/s, non-finite tau) stops and repeats the record of
 its failing step
@@ -32,6 +36,7 @@ its failing step
 from __future__ import annotations
 
 import copy
+import dataclasses
 from typing import Any
 
 import jax
@@ -39,8 +44,11 @@ import mujoco
 import numpy as np
 
 from vaufic_jax import robot
+from vaufic_jax.contact import CONTACT_MODELS, SmoothContactParams
+from vaufic_jax.contact.smooth import DEFAULT_PARAMS as DEFAULT_SMOOTH_CONTACT
 from vaufic_jax.controller import ControllerOptions, ControllerParams
 from vaufic_jax.policy import WipingPolicy
+from vaufic_jax.reference import numpy_contact
 from vaufic_jax.reference import numpy_controller as npc
 from vaufic_jax.rollout import CONTACT_FORCE_N, LoopConfig, Scene
 from vaufic_jax.scenes import grid, surfaces
@@ -48,7 +56,7 @@ from vaufic_jax.sensing import DEFAULT_OBSERVER_GAIN_PER_S, DEFAULT_WRENCH_DAMPI
 
 _QVEL_BLOWUP_RAD_S = 20.0  # as the MJX loop
 LAMBDA_EPS = 1e-5  # regularisation of J M^-1 J^T, as robot.ee_kinematics_mjx
-VISION_MODES = ("oracle", "none")
+VISION_MODES = ("oracle", "none")  # the modes of vision.modes.VISION_MODES implemented here
 DEFAULT_OPTIONS = ControllerOptions()
 
 
@@ -108,6 +116,8 @@ def reference_rollout(
     torque_bias_nm: float | np.ndarray = 0.0,
     torque_noise_std_nm: float | np.ndarray = 0.0,
     seed: int = 0,
+    contact: str = "mujoco",
+    smooth_contact: SmoothContactParams = DEFAULT_SMOOTH_CONTACT,
 ) -> dict[str, np.ndarray]:
     """Roll the loop out in C MuJoCo (see module doc); returns the fields of
     `rollout.Trajectory` as numpy arrays, recorded every `record_every` steps.
@@ -117,11 +127,18 @@ def reference_rollout(
     q0: (7,) initial joint angles [rad], zero velocity.
     observer_gain_per_s, torque_bias_nm, torque_noise_std_nm: the momentum observer and the
       joint torque sensor (sensing.ObserverParams' fields); noise drawn from numpy (seed).
+    contact, smooth_contact: the contact model (module doc) and the smooth model's parameters.
     Raises ReferenceLoopError on bad inputs and for what it does not implement (vision "jax"
     or "external", smooth switches).
     """
     dt = float(model.opt.timestep)
     _check(vision in VISION_MODES, f"vision must be one of {VISION_MODES}, got {vision!r}")
+    _check(
+        contact in CONTACT_MODELS,
+        f"contact must be one of {sorted(CONTACT_MODELS)}, got {contact!r}",
+    )
+    smooth = contact == "smooth"
+    C = dataclasses.asdict(smooth_contact.validate())
     _check(duration_s > 0 and dt > 0, "duration_s and the model's timestep must be > 0")
     n_steps = round(duration_s / dt)
     _check(
@@ -139,6 +156,9 @@ def reference_rollout(
     _check(model.nv == nj and model.nu == nj, "the reference loop expects the 7-DOF Panda scene")
 
     m = _with_surface(model, surface)
+    if smooth:
+        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+    S = npc.as_float64_dict(surface)
     ids = robot.robot_ids(m)
     ee, pads = ids.ee_site, np.asarray(ids.pad_geoms)
     P = npc.as_float64_dict(params)
@@ -209,6 +229,9 @@ def reference_rollout(
         )  # fmt: skip
         tau, st_next, info = npc.step(P, st, sensed, pol, dt, **ctrl_kw)
         d.ctrl[:nj] = tau
+        if smooth:
+            w_on_robot_0 = numpy_contact.contact_wrench_on_robot_0(C, S, p, R, v)
+            d.qfrc_applied[:nj] = J.T @ w_on_robot_0
         mujoco.mj_forwardSkip(m, d, mujoco.mjtStage.mjSTAGE_VEL, 1)
         mujoco.mj_Euler(m, d)
 
@@ -228,7 +251,7 @@ def reference_rollout(
             failed, fail_step = True, k
 
         if failed or (k + 1) % record_every == 0:
-            f_true_0 = _contact_wrench_0(m, d, pads, ee)
+            f_true_0 = -w_on_robot_0 if smooth else _contact_wrench_0(m, d, pads, ee)
             f_true_ee = np.concatenate([R.T @ f_true_0[:3], R.T @ f_true_0[3:]])
             last = dict(
                 t_s=t, q=q_k, p_0_ee=p, R_0_ee=R, p_0_d=info["p_0_d"], x_err_ee=info["x_err_ee"],
@@ -275,4 +298,5 @@ def reference_rollout_like(
         observer_gain_per_s=np.asarray(obs.gain_per_s, float),
         torque_bias_nm=np.asarray(obs.bias_nm, float),
         torque_noise_std_nm=np.asarray(obs.noise_std_nm, float), seed=seed,
+        contact=config.contact, smooth_contact=config.smooth_contact,
     )  # fmt: skip

@@ -1,0 +1,81 @@
+"""Pad-surface contact: one module per model, one table, one call in the loop.
+
+    CONTACT_MODELS["mujoco"]   MuJoCo/MJX constraint contact of the pad spheres with the
+                               height field (`mujoco_contact`)
+    CONTACT_MODELS["smooth"]   a smooth penalty contact of the pad face with the analytic
+                               surface, applied as an external force (`smooth`)
+    contact_model(name) -> ContactModel     (raises ContactConfigError)
+
+`rollout._env_step` calls `model.step(...)` once per step: it applies the contact, advances
+MJX and returns the true contact wrench (`types.ContactModel`). Choosing between them:
+docs/contact.md.
+"""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+from mujoco import mjx
+
+from vaufic_jax.contact import mujoco_contact, smooth
+from vaufic_jax.contact.smooth import SmoothContactParams
+from vaufic_jax.contact.types import ContactConfigError, ContactModel
+from vaufic_jax.robot import N_JOINTS
+
+
+def advance(m: mjx.Model, d: mjx.Data) -> mjx.Data:
+    """The rest of mjx.step after fwd_position/fwd_velocity: actuation, acceleration,
+    constraint solve, Euler integration."""
+    d = mjx.fwd_actuation(m, d)
+    d = mjx.fwd_acceleration(m, d)
+    d = mjx.solve(m, d)
+    return mjx.euler(m, d)
+
+
+def _mujoco_step(m, d, surface, kin, params):
+    del surface, kin, params
+    d = advance(m, d)
+    return d, mujoco_contact.contact_wrench_ground_truth(m, d)
+
+
+def _smooth_step(m, d, surface, kin, params: SmoothContactParams):
+    p, R, J, v = kin
+    w_on_robot_0 = smooth.contact_wrench(params, surface, p, R, v)
+    qfrc = jnp.zeros_like(d.qfrc_applied).at[:N_JOINTS].set(J.T @ w_on_robot_0)
+    d = advance(m, d.replace(qfrc_applied=qfrc))
+    return d, -w_on_robot_0
+
+
+CONTACT_MODELS: dict[str, ContactModel] = {
+    "mujoco": ContactModel(
+        name="mujoco",
+        summary="MuJoCo's pad-sphere vs height-field constraint contact (compliant pad)",
+        prepare=mujoco_contact.prepare,
+        step=_mujoco_step,
+    ),
+    "smooth": ContactModel(
+        name="smooth",
+        summary="smooth Hunt-Crossley penalty of the pad face on the analytic surface",
+        prepare=smooth.prepare,
+        step=_smooth_step,
+    ),
+}
+
+
+def contact_model(name: str) -> ContactModel:
+    """The table's entry for `name` (raises ContactConfigError naming the choices)."""
+    try:
+        return CONTACT_MODELS[name]
+    except (KeyError, TypeError):
+        raise ContactConfigError(
+            f"contact must be one of {sorted(CONTACT_MODELS)}, got {name!r}"
+        ) from None
+
+
+__all__ = [
+    "CONTACT_MODELS",
+    "ContactConfigError",
+    "ContactModel",
+    "SmoothContactParams",
+    "advance",
+    "contact_model",
+]

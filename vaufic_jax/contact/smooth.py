@@ -1,0 +1,177 @@
+"""A smooth, differentiable pad-surface contact against the scene's analytic surface.
+
+MuJoCo's height-field contact is switched off (`prepare`); instead the pad's face, N points
+in the ee frame, is pressed against the true surface h(x, y) of `scenes.surfaces` (not the
+height-field grid) by a penalty force, applied to the robot through MJX's
+`qfrc_applied = J_ee^T w` (docs/contact.md has the derivations and measurements):
+
+    delta_i   = (h(x_i, y_i) - z_i) n_z,i             penetration along the normal n_i (m);
+                                                      exact for a plane, first order in the
+                                                      curvature (the tangent plane below p_i)
+    d_i       = w softplus(delta_i / w)               C-infinity activation, width w
+    ddelta_i  = -n_i . v_i                            penetration rate (m/s)
+    f_n,i     = k_i d_i softplus_e(1 + beta ddelta_i) Hunt-Crossley: damping grows with the
+                                                      penetration, never pulls (softplus_e is
+                                                      max(., 0) smoothed over e = 0.01)
+    f_t,i     = -mu f_n,i v_t,i / sqrt(|v_t,i|^2 + v_s^2)   regularised Coulomb friction
+    w_0       = sum_i [f_n,i n_i + f_t,i ;  (p_i - p_ee) x (f_n,i n_i + f_t,i)]
+
+w_0 is the wrench ON the robot at the ee point (base frame); the loop's ground truth is -w_0
+(by the robot on the surface) and the robot's momentum observer senses it through the
+dynamics, as it senses MuJoCo's constraint force in the "mujoco" model.
+
+Choices (the numbers are the defaults of `SmoothContactParams`, measured in docs/contact.md):
+- k: total normal stiffness 24 kN/m, split evenly over the points. Today's compliant MuJoCo
+  pad (solref 0.03 1, solimp 0.3 0.9 0.004) settles at 0.63 mm compression under 15 N on a
+  flat surface (C and MJX alike); 15 N / 24 kN/m = 0.625 mm.
+- w = 0.1 mm: the force at zero penetration is k w ln 2 = 1.7 N and falls to 0.1 N at
+  0.3 mm clearance, so gradients see contact a fraction of a millimetre early while the
+  static compression moves by under 2 %.
+- beta = 20 s/m: at the 15 N static load the damping is k d beta = 300 N s/m, about the
+  critical damping 2 sqrt(k m) of the pad against the arm's 1-9 kg Cartesian inertia.
+- mu = 0.5, as the MuJoCo pairs (the paper's high-friction part).
+- v_s = 10 mm/s: below v_s the friction is viscous with slope mu F_n / v_s. Semi-implicit
+  Euler keeps the slip from flipping sign each step only while that slope times dt stays
+  below the smallest Cartesian mass (0.74 kg at the start pose): v_s >= mu F_n dt / m_min
+  = 10 mm/s at 15 N. At the policy's ~80 mm/s wiping speed friction is 99 % of Coulomb's.
+- The pad face: a centre point and a ring of n_points - 1 points at pad_radius_m = 20 mm in
+  the contact plane (ee z = 0). A tilted pad feels a restoring moment from the ring; the
+  patch is continuous as the pad slides because the surface is.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+from mujoco import mjx
+
+from vaufic_jax.contact.types import ContactConfigError
+from vaufic_jax.scenes import surfaces
+
+
+@dataclasses.dataclass(frozen=True)
+class SmoothContactParams:
+    """Static parameters of the smooth contact (module docstring: why these values).
+
+    stiffness_n_m: total normal stiffness of the pad, N/m (each point gets 1 / n_points).
+    activation_width_m: softplus width w of the penetration, m.
+    hc_damping_s_m: Hunt-Crossley beta, s/m.
+    friction_mu: Coulomb coefficient.
+    slip_reg_m_s: regularising slip speed v_s, m/s.
+    n_points: points of the pad face (centre + ring of n_points - 1), >= 4.
+    pad_radius_m: radius of the ring, m.
+    """
+
+    stiffness_n_m: float = 24_000.0
+    activation_width_m: float = 1e-4
+    hc_damping_s_m: float = 20.0
+    friction_mu: float = 0.5
+    slip_reg_m_s: float = 0.01
+    n_points: int = 7
+    pad_radius_m: float = 0.02
+
+    def validate(self) -> SmoothContactParams:
+        positive = {
+            "stiffness_n_m": self.stiffness_n_m,
+            "activation_width_m": self.activation_width_m,
+            "slip_reg_m_s": self.slip_reg_m_s,
+            "pad_radius_m": self.pad_radius_m,
+        }
+        for name, v in positive.items():
+            if not (math.isfinite(v) and v > 0):
+                raise ContactConfigError(f"{name} must be a finite number > 0, got {v!r}")
+        for name, v in (("hc_damping_s_m", self.hc_damping_s_m), ("friction_mu", self.friction_mu)):
+            if not (math.isfinite(v) and v >= 0):
+                raise ContactConfigError(f"{name} must be a finite number >= 0, got {v!r}")
+        if isinstance(self.n_points, bool) or not isinstance(self.n_points, int):
+            raise ContactConfigError(f"n_points must be an int, got {self.n_points!r}")
+        if self.n_points < 4:
+            raise ContactConfigError(
+                f"n_points must be >= 4 (a centre and a ring of 3 feel moments about both "
+                f"tool axes), got {self.n_points}"
+            )
+        return self
+
+
+DEFAULT_PARAMS = SmoothContactParams()
+_NEVER_PULL_WIDTH = 0.01  # e of softplus_e(1 + beta ddelta): dimensionless
+
+
+def pad_points_ee(params: SmoothContactParams) -> jax.Array:
+    """The pad face's points in the ee frame, (n_points, 3) m: the centre, then a ring."""
+    n_ring = params.n_points - 1
+    a = 2.0 * jnp.pi * jnp.arange(n_ring) / n_ring
+    ring = params.pad_radius_m * jnp.stack([jnp.cos(a), jnp.sin(a), jnp.zeros_like(a)], -1)
+    return jnp.concatenate([jnp.zeros((1, 3)), ring], axis=0)
+
+
+def _softplus(x: jax.Array, width: float) -> jax.Array:
+    return width * jax.nn.softplus(x / width)
+
+
+@dataclasses.dataclass(frozen=True)
+class PointForces:
+    """Per point of the pad (leading axis n_points): what the contact law computed."""
+
+    p_0: jax.Array  # (n, 3) point positions, base frame, m
+    normal_0: jax.Array  # (n, 3) upward surface normal below each point
+    penetration_m: jax.Array  # (n,) delta (negative: clearance)
+    f_n: jax.Array  # (n,) normal force magnitude, N
+    f_0: jax.Array  # (n, 3) total force on the robot at each point, base frame, N
+
+
+jax.tree_util.register_dataclass(
+    PointForces, data_fields=["p_0", "normal_0", "penetration_m", "f_n", "f_0"], meta_fields=[]
+)
+
+
+def point_forces(
+    params: SmoothContactParams,
+    surface: surfaces.Surface,
+    p_0_ee: jax.Array,
+    R_0_ee: jax.Array,
+    v_0_ee: jax.Array,
+) -> PointForces:
+    """The contact law (module docstring) at each pad point, from the ee pose p_0_ee (3,),
+    R_0_ee (3, 3) and twist v_0_ee (6,) = [v; omega] of the ee point, base frame."""
+    r_0 = pad_points_ee(params).astype(p_0_ee.dtype) @ R_0_ee.T  # (n, 3) lever arms
+    p_0 = p_0_ee + r_0
+    v_0 = v_0_ee[:3] + jnp.cross(v_0_ee[3:], r_0)  # (n, 3)
+    h, g = jax.vmap(lambda p: surfaces.height_and_gradient_0(surface, p))(p_0)
+    inv_norm = jax.lax.rsqrt(1.0 + jnp.sum(g * g, axis=-1))  # n_z, (n,)
+    n_0 = jnp.concatenate([-g, jnp.ones_like(h)[:, None]], axis=-1) * inv_norm[:, None]
+    delta = (h - p_0[:, 2]) * inv_norm
+    d = _softplus(delta, params.activation_width_m)
+    v_n = jnp.sum(n_0 * v_0, axis=-1)  # (n,) normal velocity, + away from the surface
+    k_i = params.stiffness_n_m / params.n_points
+    f_n = k_i * d * _softplus(1.0 - params.hc_damping_s_m * v_n, _NEVER_PULL_WIDTH)
+    v_t = v_0 - v_n[:, None] * n_0
+    slip = jnp.sqrt(jnp.sum(v_t * v_t, axis=-1) + params.slip_reg_m_s**2)  # > 0: safe
+    f_t = -(params.friction_mu * f_n / slip)[:, None] * v_t
+    return PointForces(p_0, n_0, delta, f_n, f_n[:, None] * n_0 + f_t)
+
+
+def wrench_on_robot_0(forces: PointForces, p_0_ee: jax.Array) -> jax.Array:
+    """(6,) [force N; moment about the ee point N m] on the robot, base frame."""
+    moment = jnp.cross(forces.p_0 - p_0_ee, forces.f_0).sum(0)
+    return jnp.concatenate([forces.f_0.sum(0), moment])
+
+
+def prepare(m: mjx.Model) -> mjx.Model:
+    """Switch MuJoCo's contacts off (the pad-surface pairs are the only ones in the scene):
+    no contacts are allocated, collided or solved for."""
+    return m.replace(opt=m.opt.replace(disableflags=m.opt.disableflags | mjx.DisableBit.CONTACT))
+
+
+def contact_wrench(
+    params: SmoothContactParams,
+    surface: surfaces.Surface,
+    p_0_ee: jax.Array,
+    R_0_ee: jax.Array,
+    v_0_ee: jax.Array,
+) -> jax.Array:
+    """The wrench ON the robot at the ee point (6,), base frame (module docstring)."""
+    return wrench_on_robot_0(point_forces(params, surface, p_0_ee, R_0_ee, v_0_ee), p_0_ee)
