@@ -1,23 +1,31 @@
-"""A smooth, differentiable pad-surface contact against the scene's analytic surface.
+"""A smooth, differentiable, passive pad-surface contact against the scene's analytic surface.
 
 MuJoCo's height-field contact is switched off (`prepare`); instead the pad's face, N points
 in the ee frame, is pressed against the true surface h(x, y) of `scenes.surfaces` (not the
 height-field grid) by a penalty force, applied to the robot through MJX's
-`qfrc_applied = J_ee^T w` (docs/contact.md has the derivations and measurements):
+`qfrc_applied = J_ee^T w` (docs/contact.md has the derivations and measurements). Per point
+p_i with velocity v_i:
 
-    delta_i   = (h(x_i, y_i) - z_i) n_z,i             penetration along the normal n_i (m);
-                                                      exact for a plane, first order in the
-                                                      curvature (the tangent plane below p_i)
-    d_i       = w softplus(delta_i / w)               C-infinity activation, width w
-    ddelta_i  = -n_i . v_i                            penetration rate (m/s)
-    f_n,i     = k_i d_i softplus_e(1 + beta ddelta_i) Hunt-Crossley: damping grows with the
-                                                      penetration, never pulls (softplus_e is
-                                                      max(., 0) smoothed over e = 0.01)
-    f_t,i     = -mu f_n,i v_t,i / sqrt(|v_t,i|^2 + v_s^2)   regularised Coulomb friction
-    w_0       = sum_i [f_n,i n_i + f_t,i ;  (p_i - p_ee) x (f_n,i n_i + f_t,i)]
+    delta_i(p)  = (h(x, y) - z) n_z(x, y)             penetration along the surface normal
+                                                      (m): the distance to the tangent plane
+                                                      below p, exact for a plane
+    d_i         = w softplus(delta_i / w)             C-infinity activation of width w
+    rate_i      = grad delta_i . v_i                  d delta_i / dt (m/s)
+    F_n,i       = k_i d_i softplus_e(1 + beta rate_i) (-grad delta_i)
+                                                      Hunt-Crossley: damping grows with the
+                                                      penetration, and it never pulls
+                                                      (softplus_e: max(., 0) smoothed, e = 0.01)
+    F_t,i       = -mu |F_n,i| v_t,i / sqrt(|v_t,i|^2 + v_s^2)   regularised Coulomb friction,
+                                                      v_t,i = v_i without its part along F_n,i
+    w_0         = sum_i [F_i ; (p_i - p_ee) x F_i],   F_i = F_n,i + F_t,i
+
+-grad delta is the surface normal n up to O(delta x curvature) (below 1 % here). Taking the
+force along -grad delta rather than n makes the elastic part exactly conservative: it is
+-grad of the potential U = sum_i k_i int d(delta) d delta, so over any closed motion the
+contact only dissipates (damping -k d beta rate^2 <= 0, friction -mu |F_n| |v_t|^2 / ... <= 0).
 
 w_0 is the wrench ON the robot at the ee point (base frame); the loop's ground truth is -w_0
-(by the robot on the surface) and the robot's momentum observer senses it through the
+(by the robot on the surface), and the robot's momentum observer senses it through the
 dynamics, as it senses MuJoCo's constraint force in the "mujoco" model.
 
 Choices (the numbers are the defaults of `SmoothContactParams`, measured in docs/contact.md):
@@ -26,7 +34,7 @@ Choices (the numbers are the defaults of `SmoothContactParams`, measured in docs
   flat surface (C and MJX alike); 15 N / 24 kN/m = 0.625 mm.
 - w = 0.1 mm: the force at zero penetration is k w ln 2 = 1.7 N and falls to 0.1 N at
   0.3 mm clearance, so gradients see contact a fraction of a millimetre early while the
-  static compression moves by under 2 %.
+  static compression moves by under 1 %.
 - beta = 20 s/m: at the 15 N static load the damping is k d beta = 300 N s/m, about the
   critical damping 2 sqrt(k m) of the pad against the arm's 1-9 kg Cartesian inertia.
 - mu = 0.5, as the MuJoCo pairs (the paper's high-friction part).
@@ -112,14 +120,21 @@ def _softplus(x: jax.Array, width: float) -> jax.Array:
     return width * jax.nn.softplus(x / width)
 
 
+def _penetration(surface: surfaces.Surface, p_0: jax.Array) -> jax.Array:
+    """delta(p) (): the distance of base-frame p_0 (3,) below the surface's tangent plane at
+    the point under it, m (negative: clearance)."""
+    h, g = surfaces.height_and_gradient_0(surface, p_0)
+    return (h - p_0[2]) * jax.lax.rsqrt(1.0 + g @ g)
+
+
 @dataclasses.dataclass(frozen=True)
 class PointForces:
     """Per point of the pad (leading axis n_points): what the contact law computed."""
 
     p_0: jax.Array  # (n, 3) point positions, base frame, m
-    normal_0: jax.Array  # (n, 3) upward surface normal below each point
+    normal_0: jax.Array  # (n, 3) unit -grad delta: the upward surface normal to O(delta kappa)
     penetration_m: jax.Array  # (n,) delta (negative: clearance)
-    f_n: jax.Array  # (n,) normal force magnitude, N
+    f_n: jax.Array  # (n,) normal force magnitude |F_n,i|, N
     f_0: jax.Array  # (n, 3) total force on the robot at each point, base frame, N
 
 
@@ -140,15 +155,15 @@ def point_forces(
     r_0 = pad_points_ee(params).astype(p_0_ee.dtype) @ R_0_ee.T  # (n, 3) lever arms
     p_0 = p_0_ee + r_0
     v_0 = v_0_ee[:3] + jnp.cross(v_0_ee[3:], r_0)  # (n, 3)
-    h, g = jax.vmap(lambda p: surfaces.height_and_gradient_0(surface, p))(p_0)
-    inv_norm = jax.lax.rsqrt(1.0 + jnp.sum(g * g, axis=-1))  # n_z, (n,)
-    n_0 = jnp.concatenate([-g, jnp.ones_like(h)[:, None]], axis=-1) * inv_norm[:, None]
-    delta = (h - p_0[:, 2]) * inv_norm
+    delta, grad = jax.vmap(jax.value_and_grad(_penetration, argnums=1), (None, 0))(surface, p_0)
     d = _softplus(delta, params.activation_width_m)
-    v_n = jnp.sum(n_0 * v_0, axis=-1)  # (n,) normal velocity, + away from the surface
+    rate = jnp.sum(grad * v_0, axis=-1)  # (n,) d delta / dt
     k_i = params.stiffness_n_m / params.n_points
-    f_n = k_i * d * _softplus(1.0 - params.hc_damping_s_m * v_n, _NEVER_PULL_WIDTH)
-    v_t = v_0 - v_n[:, None] * n_0
+    f_n = k_i * d * _softplus(1.0 + params.hc_damping_s_m * rate, _NEVER_PULL_WIDTH)
+    grad_norm = jnp.sqrt(jnp.sum(grad * grad, axis=-1))  # ~1 (> n_z > 0): safe
+    n_0 = -grad / grad_norm[:, None]
+    f_n = f_n * grad_norm
+    v_t = v_0 - jnp.sum(n_0 * v_0, axis=-1, keepdims=True) * n_0
     slip = jnp.sqrt(jnp.sum(v_t * v_t, axis=-1) + params.slip_reg_m_s**2)  # > 0: safe
     f_t = -(params.friction_mu * f_n / slip)[:, None] * v_t
     return PointForces(p_0, n_0, delta, f_n, f_n[:, None] * n_0 + f_t)

@@ -1,6 +1,7 @@
 """The smooth pad-surface contact (vaufic_jax.contact.smooth) in plain float64 numpy.
 
-    surface_height_gradient(S, x, y) -> (h, (dh/dx, dh/dy))     the surface of scenes.surfaces
+    surface_height_derivatives(S, x, y) -> (h, grad h, Hessian h)   the surface of scenes.surfaces
+    penetration_and_gradient(S, p_0) -> (delta, grad delta)
     contact_wrench_on_robot_0(C, S, p_0_ee, R_0_ee, v_0_ee) -> (6,)
 
 S is the surface as a dict of float64 scalars (numpy_controller.as_float64_dict of a
@@ -25,45 +26,71 @@ def _softplus(x: float, width: float) -> float:
     return width * np.logaddexp(0.0, x / width)
 
 
-def surface_height_gradient(
+def surface_height_derivatives(
     S: dict[str, Any], x: np.ndarray, y: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
-    """Height h (n,) m above the table and its gradient (n, 2) at surface-frame points
-    x, y (n,) m."""
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """At surface-frame points x, y (n,) m: height h (n,) m above the table, its gradient
+    (n, 2) and Hessian (n, 2, 2) 1/m, each term differentiated by hand."""
     f = {k: float(v) for k, v in S.items()}
     x, y = np.asarray(x, float), np.asarray(y, float)
+    zero = np.zeros_like(x)
     h = f["offset_m"] + f["tilt_dhdx"] * x + f["tilt_dhdy"] * y
-    gx = np.full_like(x, f["tilt_dhdx"])
-    gy = np.full_like(y, f["tilt_dhdy"])
-    a, lam, ph = f["sin_x_amp_m"], f["sin_x_wavelength_m"], f["sin_x_phase_rad"]
-    h = h + a * np.sin(2.0 * np.pi * x / lam + ph)
-    gx = gx + a * np.cos(2.0 * np.pi * x / lam + ph) * 2.0 * np.pi / lam
-    a, lam, ph = f["sin_y_amp_m"], f["sin_y_wavelength_m"], f["sin_y_phase_rad"]
-    h = h + a * np.sin(2.0 * np.pi * y / lam + ph)
-    gy = gy + a * np.cos(2.0 * np.pi * y / lam + ph) * 2.0 * np.pi / lam
+    g = np.stack([zero + f["tilt_dhdx"], zero + f["tilt_dhdy"]], -1)
+    H = np.zeros((*x.shape, 2, 2))
+    for j, u in ((0, x), (1, y)):
+        name = "xy"[j]
+        a, lam, ph = (
+            f[f"sin_{name}_amp_m"],
+            f[f"sin_{name}_wavelength_m"],
+            f[f"sin_{name}_phase_rad"],
+        )
+        c = 2.0 * np.pi / lam
+        h = h + a * np.sin(c * u + ph)
+        g[..., j] += a * c * np.cos(c * u + ph)
+        H[..., j, j] += -a * c * c * np.sin(c * u + ph)
     # Cylinder: arc kappa d^2 / (1 + sqrt(1 - kappa^2 d^2)) for |d| <= w, tangent beyond;
-    # dh/dd = kappa d / sqrt(1 - kappa^2 d^2) on the arc (its slope at d = +-w beyond).
+    # h'(d) = kappa d / sqrt(1 - kappa^2 d^2), h''(d) = kappa / (1 - kappa^2 d^2)^1.5 on the
+    # arc and 0 beyond; d changes along u = (-sin, cos)(axis angle).
     kap, th, w = f["cyl_kappa_1pm"], f["cyl_axis_angle_rad"], f["cyl_half_width_m"]
-    d = -(x - f["cyl_x_m"]) * np.sin(th) + (y - f["cyl_y_m"]) * np.cos(th)
+    u = np.array([-np.sin(th), np.cos(th)])
+    d = (x - f["cyl_x_m"]) * u[0] + (y - f["cyl_y_m"]) * u[1]
     dc = np.clip(d, -w, w)
     root = np.sqrt(1.0 - (kap * dc) ** 2)
     h = h + kap * dc**2 / (1.0 + root) + kap * dc / root * (d - dc)
-    slope = kap * dc / root
-    gx, gy = gx - slope * np.sin(th), gy + slope * np.cos(th)
-    # Gaussian bump.
-    dx, dy = x - f["bump_x_m"], y - f["bump_y_m"]
+    g = g + (kap * dc / root)[..., None] * u
+    on_arc = np.abs(d) < w
+    H = H + np.where(on_arc, kap / root**3, 0.0)[..., None, None] * np.outer(u, u)
+    # Gaussian bump: e = A exp(-r^2 / (2 s^2)); grad = -e r / s^2, H = e (r r^T / s^4 - I / s^2).
+    r = np.stack([x - f["bump_x_m"], y - f["bump_y_m"]], -1)
     sig2 = f["bump_sigma_m"] ** 2
-    e = f["bump_amp_m"] * np.exp(-(dx * dx + dy * dy) / (2.0 * sig2))
-    h, gx, gy = h + e, gx - e / sig2 * dx, gy - e / sig2 * dy
-    # Saddle.
-    k, sx, sy = f["saddle_coef_1pm"], f["saddle_x_m"], f["saddle_y_m"]
-    h, gx, gy = h + k * (x - sx) * (y - sy), gx + k * (y - sy), gy + k * (x - sx)
-    # Edge: H (1 - tanh(d / w)) / 2 along u = (cos, sin)(angle).
-    ca, sa = np.cos(f["step_angle_rad"]), np.sin(f["step_angle_rad"])
-    t = np.tanh((x * ca + y * sa - f["step_pos_m"]) / f["step_width_m"])
-    dh_ds = -0.5 * f["step_height_m"] * (1.0 - t * t) / f["step_width_m"]
-    h = h + 0.5 * f["step_height_m"] * (1.0 - t)
-    return h, np.stack([gx + dh_ds * ca, gy + dh_ds * sa], axis=-1)
+    e = f["bump_amp_m"] * np.exp(-(r * r).sum(-1) / (2.0 * sig2))
+    h = h + e
+    g = g - (e / sig2)[..., None] * r
+    H = H + e[..., None, None] * (r[..., :, None] * r[..., None, :] / sig2**2 - np.eye(2) / sig2)
+    # Saddle k (x - x_s)(y - y_s).
+    k = f["saddle_coef_1pm"]
+    h = h + k * (x - f["saddle_x_m"]) * (y - f["saddle_y_m"])
+    g = g + k * np.stack([y - f["saddle_y_m"], x - f["saddle_x_m"]], -1)
+    H = H + k * np.array([[0.0, 1.0], [1.0, 0.0]])
+    # Edge: H_s (1 - tanh(s / w)) / 2, s along e_s = (cos, sin)(angle):
+    # dh/ds = -H_s (1 - t^2) / (2 w), d2h/ds2 = H_s t (1 - t^2) / w^2.
+    e_s = np.array([np.cos(f["step_angle_rad"]), np.sin(f["step_angle_rad"])])
+    ws, hs = f["step_width_m"], f["step_height_m"]
+    t = np.tanh((x * e_s[0] + y * e_s[1] - f["step_pos_m"]) / ws)
+    h = h + 0.5 * hs * (1.0 - t)
+    g = g + (-0.5 * hs * (1.0 - t * t) / ws)[..., None] * e_s
+    H = H + (hs * t * (1.0 - t * t) / ws**2)[..., None, None] * np.outer(e_s, e_s)
+    return h, g, H
+
+
+def penetration_and_gradient(S: dict[str, Any], p_0: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """delta = (h - z) n_z (n,) m at base-frame points p_0 (n, 3) and its gradient (n, 3):
+    d delta / d(x, y) = n_z grad h - (h - z) n_z^3 H grad h, d delta / dz = -n_z."""
+    h, g, H = surface_height_derivatives(S, p_0[:, 0] - P_0_SURFACE[0], p_0[:, 1] - P_0_SURFACE[1])
+    gap = P_0_SURFACE[2] + h - p_0[:, 2]
+    n_z = 1.0 / np.sqrt(1.0 + (g * g).sum(-1))
+    d_xy = n_z[:, None] * g - (gap * n_z**3)[:, None] * np.einsum("nij,nj->ni", H, g)
+    return gap * n_z, np.column_stack([d_xy, -n_z])
 
 
 def pad_points_ee(C: dict[str, Any]) -> np.ndarray:
@@ -89,11 +116,13 @@ def contact_wrench_on_robot_0(
     r = pad_points_ee(C) @ R_0_ee.T  # (n, 3) lever arms, base frame
     p = p_0_ee + r
     v = v_0_ee[:3] + np.cross(v_0_ee[3:], r)
-    h, g = surface_height_gradient(S, p[:, 0] - P_0_SURFACE[0], p[:, 1] - P_0_SURFACE[1])
-    n = np.column_stack([-g, np.ones(len(h))]) / np.sqrt(1.0 + (g * g).sum(1))[:, None]
-    delta = (P_0_SURFACE[2] + h - p[:, 2]) * n[:, 2]
-    v_n = (n * v).sum(1)
-    f_n = k_i * _softplus(delta, w) * _softplus(1.0 - beta * v_n, NEVER_PULL_WIDTH)
-    v_t = v - v_n[:, None] * n
-    f = f_n[:, None] * n - (mu * f_n / np.sqrt((v_t * v_t).sum(1) + v_s**2))[:, None] * v_t
+    delta, grad = penetration_and_gradient(S, p)
+    rate = (grad * v).sum(1)
+    F_n = (k_i * _softplus(delta, w) * _softplus(1.0 + beta * rate, NEVER_PULL_WIDTH))[
+        :, None
+    ] * -grad
+    f_n = np.linalg.norm(F_n, axis=1)
+    n = -grad / np.linalg.norm(grad, axis=1)[:, None]
+    v_t = v - (n * v).sum(1)[:, None] * n
+    f = F_n - (mu * f_n / np.sqrt((v_t * v_t).sum(1) + v_s**2))[:, None] * v_t
     return np.concatenate([f.sum(0), np.cross(r, f).sum(0)])

@@ -1,0 +1,293 @@
+"""The contact models: the smooth pad-surface contact against physics and its numpy twin,
+the table of models, and the MuJoCo pad it is calibrated to (docs/contact.md).
+
+The law's checks run in float64 (`enable_x64`), where the model is exact up to rounding of
+a few dozen operations (~1e-14 relative), so the MJX-vs-numpy tolerance of 1e-9 leaves room
+for the different evaluation orders without depending on the CPU's float32 rounding.
+"""
+
+import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
+
+# isort: split
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from vaufic_jax.scenes import sampler, surfaces
+
+from vaufic_jax import contact, controller, experiment, robot, rollout
+from vaufic_jax.contact import smooth
+from vaufic_jax.policy import WipingPolicy
+from vaufic_jax.reference import numpy_contact, numpy_controller
+from vaufic_jax.reference.loop import reference_rollout
+
+P = smooth.SmoothContactParams()
+C_NP = dataclasses.asdict(P)
+R_DOWN = np.asarray(robot.R_0_EE_DOWN, float)  # ee z into the surface
+LAW_RTOL = 1e-9  # float64, two implementations of the same closed form
+MUJOCO_PAD_COMPRESSION_M = 0.63e-3  # measured below (test_static_compression_matches_...)
+
+
+def _flat(h=0.02):
+    return surfaces.flat(h)
+
+
+def _wrench(params, surface, p, R, v):
+    with jax.enable_x64(True):
+        f = lambda s, p, R, v: smooth.contact_wrench(params, s, p, R, v)  # noqa: E731
+        s64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), surface)
+        args = (jnp.asarray(p, jnp.float64), jnp.asarray(R, jnp.float64), jnp.asarray(v, float))
+        return np.asarray(jax.jit(f)(s64, *args))
+
+
+def _on_flat(depth_m, h=0.02, R=R_DOWN, v=np.zeros(6)):
+    """Wrench on the robot with the ee point depth_m below a flat surface at height h."""
+    p = np.array([0.55, 0.0, h - depth_m])
+    return _wrench(P, _flat(h), p, R, v)
+
+
+def test_table_and_config_validation():
+    assert set(contact.CONTACT_MODELS) == {"mujoco", "smooth"}
+    with pytest.raises(contact.ContactConfigError, match="mujoco"):
+        contact.contact_model("rigid")
+    with pytest.raises(rollout.LoopConfigError, match="contact must be one of"):
+        rollout.LoopConfig(contact="rigid").validate()
+    with pytest.raises(rollout.LoopConfigError, match="vision must be one of"):
+        rollout.LoopConfig(vision="camera").validate()
+    for bad in (
+        dict(stiffness_n_m=-1.0),
+        dict(activation_width_m=0.0),
+        dict(friction_mu=float("nan")),
+        dict(n_points=3),
+        dict(n_points=7.0),
+    ):
+        with pytest.raises(rollout.LoopConfigError):
+            rollout.LoopConfig(smooth_contact=P.__class__(**bad)).validate()
+
+
+def test_static_load_balances_and_compression_is_calibrated():
+    """Aligned pad on a flat surface: the normal force is the sum of the points' springs,
+    no lateral force, no moment; 15 N compresses it by k^-1 15 N within the activation."""
+    lo, hi = 0.0, 3e-3
+    for _ in range(60):  # bisection for the depth carrying 15 N
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if _on_flat(mid)[2] < 15.0 else (lo, mid)
+    w = _on_flat(lo)
+    np.testing.assert_allclose(w[2], 15.0, rtol=1e-6)
+    np.testing.assert_allclose(w[[0, 1, 3, 4, 5]], 0.0, atol=1e-9)
+    # softplus: d = delta + w log(1 + exp(-delta / w)), so delta = 15 / k up to 5e-3 relative
+    np.testing.assert_allclose(lo, 15.0 / P.stiffness_n_m, rtol=5e-3)
+    assert abs(lo / MUJOCO_PAD_COMPRESSION_M - 1.0) < 0.2
+
+
+@pytest.mark.parametrize("axis", [0, 1])
+@pytest.mark.parametrize("sign", [1.0, -1.0])
+def test_tilt_gives_a_restoring_moment(axis, sign):
+    """Tilting the pressed pad about an ee axis loads the ring points on the side that went
+    down: the moment on the robot turns it back (opposes the tilt)."""
+    a = sign * np.radians(2.0)
+    u = R_DOWN[:, axis]  # the tilt axis in the base frame
+    K = np.array([[0, -u[2], u[1]], [u[2], 0, -u[0]], [-u[1], u[0], 0]])
+    R = (np.eye(3) + np.sin(a) * K + (1 - np.cos(a)) * K @ K) @ R_DOWN
+    m = _on_flat(0.6e-3, R=R)[3:]
+    assert sign * (m @ u) < -0.01  # N m: opposes the rotation by a about u
+
+
+def test_friction_opposes_slip_and_saturates_at_coulomb():
+    for v_xy in ([0.05, 0.0], [-0.02, 0.03], [0.0, -0.2]):
+        v = np.array([*v_xy, 0.0, 0.0, 0.0, 0.0])
+        w = _on_flat(0.6e-3, v=v)
+        f_t, f_n = w[:2], w[2]
+        assert f_t @ v[:2] < 0
+        np.testing.assert_allclose(f_t / np.linalg.norm(f_t), -v[:2] / np.linalg.norm(v[:2]))
+        speed = np.linalg.norm(v_xy)
+        coulomb = P.friction_mu * f_n * speed / np.sqrt(speed**2 + P.slip_reg_m_s**2)
+        np.testing.assert_allclose(np.linalg.norm(f_t), coulomb, rtol=1e-9)
+        assert np.linalg.norm(f_t) <= P.friction_mu * f_n
+
+
+def test_never_pulls_and_damps_compression():
+    """Hunt-Crossley: pressing in (v_z < 0 for ee z down... base z velocity < 0) adds force,
+    pulling out fast drives the normal force to ~0, never below."""
+    rest = _on_flat(0.6e-3)[2]
+    pressing = _on_flat(0.6e-3, v=np.array([0, 0, -0.02, 0, 0, 0.0]))[2]
+    leaving = _on_flat(0.6e-3, v=np.array([0, 0, 1.0, 0, 0, 0.0]))[2]
+    np.testing.assert_allclose(pressing, rest * (1 + P.hc_damping_s_m * 0.02), rtol=1e-6)
+    assert 0.0 <= leaving < 1e-6 * rest
+
+
+def _along(surface, path_p, R, v):
+    with jax.enable_x64(True):
+        s64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), surface)
+        R64, v64 = jnp.asarray(R, jnp.float64), jnp.asarray(v, jnp.float64)
+        f = jax.jit(jax.vmap(lambda p: smooth.contact_wrench(P, s64, p, R64, v64)))
+        jf = jax.jit(jax.vmap(jax.jacfwd(lambda p: smooth.contact_wrench(P, s64, p, R64, v64))))
+        pp = jnp.asarray(path_p, jnp.float64)
+        return np.asarray(f(pp)), np.asarray(jf(pp))
+
+
+def test_wrench_is_continuous_across_grid_edges_and_the_activation():
+    """Slide the pressed pad over the paper surface across many cells of the old height-field
+    grid (8.1 mm, where MuJoCo's contact set jumps), and push it through the activation: the
+    wrench changes by no more than its autodiff derivative predicts between samples 20 um
+    apart (a jump would exceed it by orders of magnitude)."""
+    s = surfaces.paper_surface()
+    y = np.linspace(-0.03, 0.05, 4001)  # 20 um steps across ~10 grid rows and diagonals
+    x = 0.55 + 0.3 * (y + 0.03) * 0.1
+    z = np.asarray(
+        [
+            float(surfaces.height_0(s, jnp.array([a, b, 0.0])))
+            for a, b in zip(x[::400], y[::400], strict=True)
+        ]
+    )
+    z = np.interp(y, y[::400], z) - 0.4e-3
+    path = np.stack([x, y, z], -1)
+    w, dw_dp = _along(s, path, R_DOWN, np.zeros(6))
+    step = np.diff(path, axis=0)
+    predicted = np.einsum("nij,nj->ni", 0.5 * (dw_dp[1:] + dw_dp[:-1]), step)
+    scale = np.abs(w).max(0) + 1e-3
+    assert np.max(np.abs(np.diff(w, axis=0) - predicted) / scale) < 1e-4
+    # Through the activation: depth from -1 mm (clear) to +1 mm.
+    depth = np.linspace(-1e-3, 1e-3, 2001)
+    path = np.stack([np.full_like(depth, 0.55), np.zeros_like(depth), 0.02 - depth], -1)
+    w, dw_dp = _along(_flat(), path, R_DOWN, np.zeros(6))
+    assert np.all(np.diff(w[:, 2]) > 0)  # monotone: deeper is harder
+    assert w[0, 2] < 1e-3 and w[-1, 2] > 20.0
+    predicted = np.einsum("nij,nj->ni", 0.5 * (dw_dp[1:] + dw_dp[:-1]), np.diff(path, axis=0))
+    assert np.max(np.abs(np.diff(w[:, 2]) - predicted[:, 2])) < 1e-4 * w[-1, 2]
+
+
+def test_closed_load_unload_cycle_creates_no_energy():
+    """Press the pad in while sliding and tilting, then retrace to the start: the work the
+    surface does on the robot over the closed cycle is <= 0 (elastic part conservative,
+    damping and friction dissipate). Trapezoid rule on 20 000 samples, float64."""
+    s = surfaces.paper_surface()
+    n = 20_000
+    t = np.linspace(0.0, 2.0, n)  # s
+    phase = np.sin(np.pi * t / 2.0) ** 2  # 0 -> 1 -> 0: load and unload
+    p0 = np.array([0.55, -0.01, float(surfaces.height_0(s, jnp.array([0.55, -0.01, 0.0])))])
+    p = p0 + np.stack([0.004 * phase, 0.01 * np.sin(np.pi * t), 1e-3 - 2.2e-3 * phase], -1)
+    ang = np.radians(3.0) * np.sin(np.pi * t)  # tilt about base x, out and back
+    dp = np.gradient(p, t, axis=0)
+    dang = np.gradient(ang, t)
+    with jax.enable_x64(True):
+        s64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), s)
+
+        def w_at(p, a, v):
+            c, si = jnp.cos(a), jnp.sin(a)
+            Rx = jnp.array([[1.0, 0, 0], [0, c, -si], [0, si, c]])
+            return smooth.contact_wrench(P, s64, p, Rx @ jnp.asarray(R_DOWN), v)
+
+        v6 = np.concatenate([dp, np.stack([dang, 0 * t, 0 * t], -1)], -1)
+        w = np.asarray(jax.jit(jax.vmap(w_at))(jnp.asarray(p), jnp.asarray(ang), jnp.asarray(v6)))
+    power = np.sum(w * v6, axis=1)  # W, surface on robot
+    work = np.trapezoid(power, t)
+    loaded = np.abs(w[:, 2]).max()
+    assert loaded > 20.0  # the cycle did load the pad
+    assert work <= 1e-6  # J: none created (float64 trapezoid error ~1e-9 J here)
+    # Without damping and friction the cycle is conservative: the work is ~0.
+    elastic = dataclasses.replace(P, hc_damping_s_m=0.0, friction_mu=0.0)
+    with jax.enable_x64(True):
+        w_el = np.asarray(
+            jax.jit(
+                jax.vmap(
+                    lambda p, a, v: smooth.contact_wrench(
+                        elastic,
+                        s64,
+                        p,
+                        jnp.array(
+                            [[1.0, 0, 0], [0, jnp.cos(a), -jnp.sin(a)], [0, jnp.sin(a), jnp.cos(a)]]
+                        )
+                        @ jnp.asarray(R_DOWN),
+                        v,
+                    )
+                )
+            )(jnp.asarray(p), jnp.asarray(ang), jnp.asarray(v6))
+        )
+    work_el = np.trapezoid(np.sum(w_el * v6, axis=1), t)
+    assert abs(work_el) < 1e-3 * np.trapezoid(np.abs(np.sum(w_el * v6, axis=1)), t)
+
+
+def _one_surface_per_kind(seed):
+    out = []
+    for i, kind in enumerate(sampler.KINDS):
+        out += surfaces.unstack(
+            sampler.sample_surfaces(jax.random.PRNGKey(seed + i), 1, kinds=(kind,))
+        )
+    return out
+
+
+def test_jax_and_numpy_models_agree_on_random_states():
+    """The MJX-side law against the numpy reference on a sampled surface of every kind,
+    random poses near the surface and random twists (float64)."""
+    rng = np.random.default_rng(0)
+    for s in _one_surface_per_kind(3):
+        S = numpy_controller.as_float64_dict(s)
+        for _ in range(3):
+            xy = np.array([0.55, 0.0]) + rng.uniform([-0.08, -0.15], [0.08, 0.15])
+            h, _, _ = numpy_contact.surface_height_derivatives(S, xy[:1] - 0.55, xy[1:])
+            p = np.array([*xy, h[0] - rng.uniform(-1e-3, 2e-3)])
+            axis = rng.normal(size=3)
+            axis *= np.radians(rng.uniform(0, 15)) / np.linalg.norm(axis)
+            K = np.array([[0, -axis[2], axis[1]], [axis[2], 0, -axis[0]], [-axis[1], axis[0], 0]])
+            a = np.linalg.norm(axis)
+            Kn = K / a
+            R = (np.eye(3) + np.sin(a) * Kn + (1 - np.cos(a)) * Kn @ Kn) @ R_DOWN
+            v = np.concatenate([rng.normal(0, 0.05, 3), rng.normal(0, 0.5, 3)])
+            w_np = numpy_contact.contact_wrench_on_robot_0(C_NP, S, p, R, v)
+            w_jx = _wrench(P, s, p, R, v)
+            np.testing.assert_allclose(
+                w_jx, w_np, rtol=LAW_RTOL, atol=LAW_RTOL * (1 + np.abs(w_np).max())
+            )
+
+
+def test_numpy_surface_matches_the_library_surface():
+    """Height, gradient and Hessian by hand (numpy) against autodiff of scenes.surfaces."""
+    x = np.linspace(-0.12, 0.12, 7)
+    y = np.linspace(-0.24, 0.24, 9)
+    X, Y = (a.ravel() for a in np.meshgrid(x, y))
+    for s in _one_surface_per_kind(5):
+        h_np, g_np, H_np = numpy_contact.surface_height_derivatives(
+            numpy_controller.as_float64_dict(s), X, Y
+        )
+        with jax.enable_x64(True):
+            s64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), s)
+            pts = jnp.stack([jnp.asarray(X) + 0.55, jnp.asarray(Y), 0 * jnp.asarray(X)], -1)
+            h, g = jax.vmap(lambda p: surfaces.height_and_gradient_0(s64, p))(pts)
+            H = jax.vmap(lambda a, b: surfaces.hessian(s64, a, b))(jnp.asarray(X), jnp.asarray(Y))
+        np.testing.assert_allclose(np.asarray(h), h_np, rtol=0, atol=1e-12)
+        np.testing.assert_allclose(np.asarray(g), g_np, rtol=1e-9, atol=1e-10)
+        np.testing.assert_allclose(np.asarray(H), H_np, rtol=1e-9, atol=1e-8)
+
+
+def _settled_compression(contact_name):
+    surf = _flat(0.02)
+    m = experiment.model_for(surf)
+    scene = experiment.make_scene(m, surf, experiment.StartPose(tilt_deg=0.0, clearance_m=0.005))
+    still = WipingPolicy(
+        force_ee=jnp.array([0, 0, 15.0, 0, 0, 0]),
+        radius_m=jnp.asarray(0.0),
+        omega_rad_s=jnp.asarray(0.0),
+        drift_m_s=jnp.asarray(0.0),
+    )
+    out = reference_rollout(
+        controller.make_params(), surf, np.asarray(scene.q0), still, model=m, duration_s=4.0,
+        contact=contact_name,
+    )  # fmt: skip
+    late = slice(-50, None)  # the last 0.5 s
+    return np.mean((out["surface_height_m"] - out["p_0_ee"][:, 2])[late]), np.mean(
+        out["f_true_ee"][late, 2]
+    )
+
+
+def test_static_compression_matches_the_mujoco_pad_in_the_closed_loop():
+    """The calibration, measured: the robot pushes 15 N onto a flat surface with each
+    contact model (C reference loop); the settled compressions agree within 20 %."""
+    comp_mj, f_mj = _settled_compression("mujoco")
+    comp_sm, f_sm = _settled_compression("smooth")
+    np.testing.assert_allclose([f_mj, f_sm], 15.0, atol=0.1)
+    assert abs(comp_mj / MUJOCO_PAD_COMPRESSION_M - 1) < 0.1  # the constant above is current
+    assert abs(comp_sm / comp_mj - 1.0) < 0.2
