@@ -68,18 +68,30 @@ LONG_FORCE_RMSE_ATOL_N = 0.5
 LONG_ENERGY_ATOL_J = 0.05
 LONG_ALIGN_ATOL_DEG = 0.5
 LONG_CONTACT_LOSS_ATOL = 0.03
+# The smooth contact (contact.smooth vs reference.numpy_contact): no discrete contact set,
+# so only float32 vs float64 rounding separates the loops, through impact and wiping alike
+# (measured over 10 s: 8.5 um, true force 6 mN per sample in steady contact; during the
+# ~120 N impact 62 mN on a 4 N friction force, 5e-4 of the peak). Bounds ~5x that.
+SMOOTH_POS_ATOL_M = 5e-5
+SMOOTH_FORCE_ATOL_N = 0.05  # per sample, after the impact (t >= STEADY_FROM_S)
+SMOOTH_FORCE_RTOL = 3e-3  # per sample over the whole run, relative to the peak force
+SMOOTH_TAU_RTOL = 5e-3
+SMOOTH_RHO_ATOL = 1e-3
+SMOOTH_ENERGY_ATOL_J = 5e-3
 # SO(3) in the numpy reference vs scipy (both float64).
 ROT_ATOL = 1e-12
 
 STEADY_FROM_S = 0.3
 
 
-def _run_both(duration_s: float, record_every: int):
+def _run_both(duration_s: float, record_every: int, contact: str = "mujoco"):
     surf = surfaces.paper_surface()
     cm = experiment.model_for(surf)
     scene = experiment.make_scene(cm, surf)
     params = controller.make_params()
-    cfg = rollout.LoopConfig(duration_s=duration_s, vision="oracle", record_every=record_every)
+    cfg = rollout.LoopConfig(
+        duration_s=duration_s, vision="oracle", record_every=record_every, contact=contact
+    )
     m = rollout.put_model(cm)
     fn = jax.jit(lambda p, s, k: rollout.rollout(p, s, paper_policy(), k, model=m, config=cfg))
     mj = {k: np.asarray(v) for k, v in vars(fn(params, scene, jax.random.PRNGKey(0))).items()}
@@ -172,6 +184,34 @@ def test_steady_contact_and_summary_metrics(short):
     f_obs, f_true = ref["f_ext_ee"][w, 2], ref["f_true_ee"][w, 2]
     assert abs(f_obs.mean() - f_true.mean()) < OBSERVER_MEAN_ATOL_N
     np.testing.assert_allclose(f_obs, f_true, atol=OBSERVER_SAMPLE_ATOL_N)
+
+
+def _assert_smooth_loops_agree(mj, ref):
+    assert not ref["failed"] and not mj["failed"]
+    assert mj["in_contact"].mean() > 0.8  # it pressed on the surface most of the run
+    np.testing.assert_allclose(ref["p_0_ee"], mj["p_0_ee"], atol=SMOOTH_POS_ATOL_M)
+    w = mj["t_s"] >= STEADY_FROM_S
+    for k in ("f_true_ee", "f_ext_ee"):
+        assert _max_rel(ref[k][:, :3], mj[k][:, :3]) < SMOOTH_FORCE_RTOL, k
+        np.testing.assert_allclose(ref[k][w, :3], mj[k][w, :3], atol=SMOOTH_FORCE_ATOL_N)
+    assert _max_rel(ref["tau_nm"], mj["tau_nm"]) < SMOOTH_TAU_RTOL
+    np.testing.assert_allclose(ref["rho_align"], mj["rho_align"], atol=SMOOTH_RHO_ATOL)
+    for k in ("S_ti_j", "S_tf_j"):
+        np.testing.assert_allclose(ref[k], mj[k], atol=SMOOTH_ENERGY_ATOL_J)
+
+
+def test_smooth_contact_loops_agree_through_impact():
+    """contact="smooth", 2 s from free flight through the impact into steady pressing."""
+    _assert_smooth_loops_agree(*_run_both(2.0, 1, contact="smooth"))
+
+
+@pytest.mark.slow
+def test_smooth_contact_loops_agree_while_wiping():
+    """contact="smooth", 10 s: rho_align reaches 1 and the wiping motion starts."""
+    mj, ref = _run_both(10.0, 10, contact="smooth")
+    _assert_smooth_loops_agree(mj, ref)
+    assert mj["rho_align"].max() == 1.0
+    assert max(_metrics(mj)["motion_mae_mm"][:2]) > 5.0  # the tool did move along the path
 
 
 @pytest.mark.slow
