@@ -43,6 +43,7 @@ import jax
 from vaufic_jax.scenes import KINDS
 
 from vaufic_jax import batch, tuning
+from vaufic_jax.contact import CONTACT_MODELS
 
 
 def main() -> None:
@@ -52,6 +53,8 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=None,
                     help="envs per compiled chunk (default: auto, config.auto_chunk)")  # fmt: skip
     ap.add_argument("--vision", default="jax", choices=["jax", "oracle", "none"])
+    ap.add_argument("--contact", default="mujoco", choices=sorted(CONTACT_MODELS),
+                    help="pad-surface contact model of the loop (docs/contact.md)")  # fmt: skip
     ap.add_argument("--duration", type=float, default=20.0, help="s (the paper: 20)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--devices", type=int, default=None, help="shard over the first K devices")
@@ -76,7 +79,8 @@ def main() -> None:
         )
     params = tuning.load_params(args.params) if args.params else None
     config = batch.BatchConfig(
-        n=args.n, seed=args.seed, vision=args.vision, duration_s=args.duration, params=params,
+        n=args.n, seed=args.seed, vision=args.vision, contact=args.contact,
+        duration_s=args.duration, params=params,
         chunk_size=args.chunk, devices=args.devices, observer_noise_nm=args.noise,
         kinds=tuple(k.strip() for k in args.kinds.split(",") if k.strip()),
         resample_attempts=args.resample, pipeline_depth=args.depth,

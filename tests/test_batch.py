@@ -96,7 +96,8 @@ def _diff(a: dict, b: dict, rtol: float = 0.0, atol: float = 0.0, skip=()) -> di
         dict(kinds=()), dict(kinds=("flat", "flat")), dict(resample_attempts=-1),
         dict(duration_s=0.0), dict(duration_s=float("nan")), dict(record_every=7),
         dict(record_every=0), dict(duration_s=0.01), dict(pipeline_depth=0),
-        dict(params="table1"), dict(options=None),
+        dict(params="table1"), dict(options=None), dict(contact="rigid"),
+        dict(smooth_contact=None),
     ],
 )  # fmt: skip
 def test_bad_settings_raise_domain_errors_before_any_compile(change):
@@ -337,6 +338,18 @@ def test_rows_match_todays_path_on_the_same_surfaces_and_starts(cache, run4, env
         assert _diff(same, today, 1e-4, 1e-4) == {}, "device vs numpy metrics"
         new = {k: rows[i][k] for k in today}
         assert _diff(new, today, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL) == {}, f"env {i}"
+
+
+@pytest.mark.slow
+def test_smooth_contact_runs_through_the_same_path(cache):
+    """contact="smooth" reaches the loop (LoopConfig.contact) and the start check."""
+    cfg = dataclasses.replace(CFG, contact="smooth")
+    assert cfg.loop_config().contact == "smooth"
+    rows, s = evaluate(cfg, cache=cache, progress=False)
+    assert s["settings"]["contact"] == "smooth"
+    c = s["counts"]
+    assert (c["n_run"], c["n_failed"], c["n_nonfinite"], c["n_chunk_crashed"]) == (4, 0, 0, 0)
+    assert all(math.isfinite(r["force_mae_n"]) for r in rows)
 
 
 @pytest.fixture(scope="module")

@@ -229,6 +229,19 @@ def test_unreachable_and_touching_starts_are_flagged(model, sampled):
     assert d.ncon > 0 and e.start_pad_clearance_m[2] < 0
 
 
+def test_smooth_contact_start_check_uses_the_smooth_pad(model, sampled):
+    """With contact="smooth" the start check is the smooth model's pad face on the analytic
+    surface: 4 mm inside is flagged, the paper's start (15 mm above) is not, and the
+    clearance reported is that of the face's lowest point (below 15 mm: the 10 deg tilt)."""
+    s = jax.tree.map(lambda a: a[:2], sampled[0])
+    starts = [experiment.StartPose(), experiment.StartPose(clearance_m=-0.004)]
+    e = jax.device_get(
+        E.envs_from_surfaces(model, s, starts, np.zeros((2, 2), np.uint32), contact="smooth")
+    )
+    assert e.setup_code.tolist() == [0, 4]
+    assert 0.005 < e.start_pad_clearance_m[0] < 0.015 and e.start_pad_clearance_m[1] < 0
+
+
 @pytest.mark.slow
 def test_start_contact_check_agrees_with_mujoco_c(model):
     """Over 48 sampled surfaces started 1-9 mm above them (the tilt brings the pad's rim

@@ -18,6 +18,7 @@ import jax
 import numpy as np
 
 from vaufic_jax import rollout, sensing
+from vaufic_jax.contact import SmoothContactParams
 from vaufic_jax.controller import ControllerOptions, ControllerParams
 from vaufic_jax.controller.params import InvalidParameterError
 from vaufic_jax.experiment import StartPose
@@ -100,6 +101,10 @@ class BatchConfig:
     duration_s: simulated seconds per environment (the paper: 20).
     record_every: the trajectory (on the device only) keeps every n-th 1 kHz step; metrics and
       limit checks see these samples.
+    contact: the loop's pad-surface contact model (`contact.CONTACT_MODELS`: "mujoco", the
+      MJX constraint contact of the pad spheres with the height field; "smooth", a penalty
+      contact of the pad face with the analytic surface); smooth_contact: its parameters.
+      The start pose's contact check follows the same model.
     options: the controller's static switches (ablations, smooth law).
     params: controller parameters (None: Table I, `make_params()`).
     chunk_size: environments per compiled program call (rounded up to a multiple of the
@@ -126,6 +131,8 @@ class BatchConfig:
     vision: str = "jax"
     duration_s: float = 20.0
     record_every: int = 10
+    contact: str = "mujoco"
+    smooth_contact: SmoothContactParams = dataclasses.field(default_factory=SmoothContactParams)
     options: ControllerOptions = dataclasses.field(default_factory=ControllerOptions)
     params: ControllerParams | None = None
     chunk_size: int | None = None
@@ -158,6 +165,10 @@ class BatchConfig:
         kinds = tuple(self.kinds)
         if not kinds or any(k not in KINDS for k in kinds) or len(set(kinds)) != len(kinds):
             raise BatchConfigError(f"kinds must be distinct names from {KINDS}, got {kinds}")
+        if not isinstance(self.smooth_contact, SmoothContactParams):
+            raise BatchConfigError(
+                f"smooth_contact must be SmoothContactParams: {self.smooth_contact!r}"
+            )
         if not isinstance(self.options, ControllerOptions):
             raise BatchConfigError(f"options must be ControllerOptions, got {self.options!r}")
         if self.params is not None and not isinstance(self.params, ControllerParams):
@@ -193,6 +204,8 @@ class BatchConfig:
                 vision=self.vision,
                 record_every=int(self.record_every),
                 options=self.options,
+                contact=self.contact,
+                smooth_contact=self.smooth_contact,
             ).validate()
         except rollout.LoopConfigError as e:
             raise BatchConfigError(str(e)) from e
@@ -236,7 +249,8 @@ class BatchConfig:
     def to_json(self) -> dict:
         """The settings as JSON-able data (for summary.json)."""
         return dict(
-            n=int(self.n), seed=int(self.seed), vision=self.vision,
+            n=int(self.n), seed=int(self.seed), vision=self.vision, contact=self.contact,
+            smooth_contact=dataclasses.asdict(self.smooth_contact),
             duration_s=float(self.duration_s), record_every=int(self.record_every),
             options=repr(self.options), params_default=self.params is None,
             chunk_size=self.rounded_chunk(), devices=[str(x) for x in self.resolved_devices()],

@@ -14,10 +14,12 @@ pose). Its inputs never depend on its chunk, its position in it, or n.
   clearance and tilt, u = uniform(stream 2, (4,), -1, 1) exactly as before.
 - q0: `robot.solve_ik_mjx_batch` (damped least squares on the MJX kinematics, the C solver's
   iteration and restarts), converged when within 1e-4 m and 1e-3 rad (`solve_ik`'s tolerances).
-- Out of contact at the start: the MJX collider (`mjx.collision`, the loop's own contacts) on
-  the environment's height field at q0 finds no pad sphere penetrating; the same check as the C
-  `mj_forward` + `ncon` before. `start_pad_clearance_m` is, for information, the smallest
-  distance of a pad sphere to the analytic surface (tangent-plane estimate).
+- Out of contact at the start, as the loop's contact model sees it (`LoopConfig.contact`):
+  "mujoco": the MJX collider (`mjx.collision`, the loop's own contacts) on the environment's
+  height field at q0 finds no pad sphere penetrating, the same check as the C `mj_forward` +
+  `ncon` before; `start_pad_clearance_m` is then the smallest distance of a pad sphere to the
+  analytic surface (tangent-plane estimate). "smooth": every point of the smooth model's pad
+  face is above the analytic surface; `start_pad_clearance_m` is their smallest clearance.
 Setup failures are data, not exceptions: `setup_code` is a bitmask of SETUP_REASONS (0: ok),
 and the environment stays in its row. With resample_attempts = k > 0, a failed environment
 redraws its surface and start pose (keys fold_in(stream key, r), r = 1..k) until one passes.
@@ -32,6 +34,7 @@ from mujoco import mjx
 
 from vaufic_jax import experiment, robot
 from vaufic_jax._pytree import pytree_dataclass
+from vaufic_jax.contact import SmoothContactParams, smooth
 from vaufic_jax.scenes import KINDS, grid, surfaces
 from vaufic_jax.scenes.sampler import MAX_ATTEMPTS_BATCHED, sample_surfaces_batched
 from vaufic_jax.scenes.surfaces import Surface
@@ -46,6 +49,7 @@ SETUP_REASONS = {
     4: "start_in_contact",  # a pad sphere penetrates the surface at q0
 }
 _BASE_START = experiment.StartPose()
+DEFAULT_SMOOTH = SmoothContactParams()
 
 
 @pytree_dataclass
@@ -124,8 +128,9 @@ def start_targets(
     return jax.vmap(one)(surface, x_m, y_m, clearance_m, tilt_deg)
 
 
-def _start_contact(m: mjx.Model, surface: Surface, q: jax.Array) -> tuple[jax.Array, jax.Array]:
-    """(any pad sphere penetrates the height field at q, smallest pad-to-surface distance m)."""
+def _start_contact_mujoco(m: mjx.Model, surface: Surface, q: jax.Array, _params):
+    """(any pad sphere penetrates the height field at q, smallest pad-sphere distance to the
+    analytic surface, m: the tangent-plane estimate)."""
     ids = robot.robot_ids(m)
     m_s = m.replace(hfield_data=surfaces.hfield_data(surface).astype(m.hfield_data.dtype))
     d = mjx.make_data(m_s)
@@ -141,6 +146,23 @@ def _start_contact(m: mjx.Model, surface: Surface, q: jax.Array) -> tuple[jax.Ar
     return touching, jnp.min(jax.vmap(clearance)(c))
 
 
+def _start_contact_smooth(m: mjx.Model, surface: Surface, q: jax.Array, params):
+    """(a point of the smooth model's pad face is at or below the surface at q, the smallest
+    clearance of its points, m: minus the model's penetration)."""
+    ids = robot.robot_ids(m)
+    d = mjx.make_data(m)
+    d = mjx.kinematics(m, d.replace(qpos=d.qpos.at[: robot.N_JOINTS].set(q)))
+    p = d.site_xpos[ids.ee_site]
+    R = d.site_xmat[ids.ee_site].reshape(3, 3)
+    pen = smooth.point_forces(params, surface, p, R, jnp.zeros(6, p.dtype)).penetration_m
+    return jnp.any(pen >= 0.0), -jnp.max(pen)
+
+
+# The start-contact check of each contact model (`LoopConfig.contact`): the geometry that
+# model's loop collides.
+START_CONTACT = {"mujoco": _start_contact_mujoco, "smooth": _start_contact_smooth}
+
+
 def setup(
     m: mjx.Model,
     surface: Surface,
@@ -151,16 +173,21 @@ def setup(
     kind: jax.Array,
     surface_ok: jax.Array | None = None,
     surface_attempts: jax.Array | None = None,
+    contact: str = "mujoco",
+    smooth_contact: SmoothContactParams = DEFAULT_SMOOTH,
 ) -> EnvBatch:
     """Environments from given surfaces (n,), start poses (dict of (n,) arrays named as in
-    EnvBatch) and rollout keys (n, 2): IK and the start-contact check, batched (jittable)."""
+    EnvBatch) and rollout keys (n, 2): IK and the start-contact check of the contact model
+    `contact` ("mujoco": the pad spheres against the height field, MJX's collider; "smooth":
+    the smooth model's pad face against the analytic surface), batched (jittable)."""
     n = index.shape[0]
     p, R = start_targets(
         surface, starts["start_x_m"], starts["start_y_m"], starts["start_clearance_m"],
         starts["start_tilt_deg"],
     )  # fmt: skip
     ik = robot.solve_ik_mjx_batch(m, p, R, jnp.asarray(robot.Q_READY, jnp.float32))
-    touching, clearance = jax.vmap(lambda s, q: _start_contact(m, s, q))(surface, ik.q)
+    check = START_CONTACT[contact]
+    touching, clearance = jax.vmap(lambda s, q: check(m, s, q, smooth_contact))(surface, ik.q)
     surface_ok = jnp.ones(n, bool) if surface_ok is None else surface_ok
     code = (
         jnp.where(surface_ok, 0, 1) + jnp.where(ik.converged, 0, 2) + jnp.where(touching, 4, 0)
@@ -191,6 +218,8 @@ def make_envs(
     start_jitter: StartJitter | None = None,
     resample_attempts: int = 0,
     max_surface_attempts: int = MAX_ATTEMPTS_BATCHED,
+    contact: str = "mujoco",
+    smooth_contact: SmoothContactParams = DEFAULT_SMOOTH,
 ) -> EnvBatch:
     """Environments `indices` (n,) of `seed` (module doc), batched and jittable (seed and
     indices may be traced; kinds, jitter and resample_attempts are static; jitter None: the
@@ -209,6 +238,7 @@ def make_envs(
         envs = setup(
             m, s, jittered_starts(_redraw(k_start, r), start_jitter), k_roll,
             index=indices, kind=kind_table[kind], surface_ok=ok, surface_attempts=used,
+            contact=contact, smooth_contact=smooth_contact,
         )  # fmt: skip
         return envs.replace(setup_attempt=jnp.full_like(envs.setup_attempt, r))
 
@@ -240,6 +270,8 @@ def envs_from_surfaces(
     *,
     kind: str | list[str] = "flat",
     index: np.ndarray | None = None,
+    contact: str = "mujoco",
+    smooth_contact: SmoothContactParams = DEFAULT_SMOOTH,
 ) -> EnvBatch:
     """Environments from given surfaces (fields (n,), e.g. `scenes.stack` of the paper's
     family) and start poses (one for all or one per surface), with rollout keys (n, 2):
@@ -257,7 +289,9 @@ def envs_from_surfaces(
     )  # fmt: skip
     idx = np.arange(n) if index is None else np.asarray(index)
     return jax.jit(
-        lambda s, st, k, i, c: setup(m, s, st, k, index=i, kind=c)
+        lambda s, st, k, i, c: setup(
+            m, s, st, k, index=i, kind=c, contact=contact, smooth_contact=smooth_contact
+        )
     )(surface, st, jnp.asarray(keys, jnp.uint32), jnp.asarray(idx, jnp.int32),
       jnp.asarray([KINDS.index(k) for k in kinds], jnp.int32))  # fmt: skip
 

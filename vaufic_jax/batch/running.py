@@ -88,14 +88,15 @@ def shardings(devices: tuple[jax.Device, ...]) -> tuple[NamedSharding, NamedShar
 def _prepare_program(cache: ProgramCache, config: BatchConfig, size: int):
     devices = config.resolved_devices()
     key = ("prepare", tuple(config.kinds), config.start_jitter, config.resample_attempts,
-           devices, size)  # fmt: skip
+           config.contact, config.smooth_contact, devices, size)  # fmt: skip
     m = cache.model()
     batch, repl = shardings(devices)
 
     def prepare(seed, indices):
         return environments.make_envs(
             m, seed, indices, kinds=tuple(config.kinds), start_jitter=config.start_jitter,
-            resample_attempts=config.resample_attempts,
+            resample_attempts=config.resample_attempts, contact=config.contact,
+            smooth_contact=config.smooth_contact,
         )  # fmt: skip
 
     fn = jax.jit(prepare, in_shardings=(repl, batch), out_shardings=batch)
@@ -160,6 +161,7 @@ class _Programs:
             lambda: environments.make_envs(
                 cache.model(), jnp.uint32(0), jnp.zeros(self.size, jnp.int32),
                 kinds=tuple(config.kinds), start_jitter=config.start_jitter,
+                contact=config.contact, smooth_contact=config.smooth_contact,
             )
         )  # fmt: skip
         run_key, run_lower = _run_program(cache, config, self.size, env_shapes, _shapes(self.args))
