@@ -137,6 +137,8 @@ class _Chunk:
     t_dispatch: float = 0.0
     t_dispatched: float = 0.0
     t_ready: float = 0.0
+    prepare_call_s: float = 0.0  # how long the prepare call held the dispatch thread
+    run_call_s: float = 0.0  # and the run call (on GPU: about their device times)
 
 
 def _pad(a: np.ndarray, size: int) -> np.ndarray:
@@ -261,6 +263,11 @@ def _pipeline(
         run_s=run_s,
         device_busy_s=busy,
         device_idle_s=idle,
+        # How long the calls held the dispatch thread: on GPU (the MJX solver's while loops
+        # wait on the device) about the device time of preparation and of the rollouts; on
+        # CPU (asynchronous dispatch) about zero.
+        prepare_call_s=sum(ch.prepare_call_s for ch in chunks),
+        run_call_s=sum(ch.run_call_s for ch in chunks),
         n_steps=n_steps,
         chunk_size=programs.size,
         devices=[str(d) for d in programs.devices],
@@ -310,8 +317,12 @@ def evaluate(
     ]
 
     def dispatch(ch: _Chunk):
+        t0 = time.perf_counter()
         envs = programs.prepare(seed, jax.device_put(ch.inputs, programs.batch_sh))
-        return envs, programs.run(*programs.args, envs)
+        t1 = time.perf_counter()
+        out = programs.run(*programs.args, envs)
+        ch.prepare_call_s, ch.run_call_s = t1 - t0, time.perf_counter() - t1
+        return envs, out
 
     rows, timing = _pipeline(
         programs, chunks, dispatch, total=len(idx), progress=progress, on_rows=on_rows
@@ -348,7 +359,10 @@ def evaluate_envs(
 
     def dispatch(ch: _Chunk):
         e = jax.device_put(ch.inputs, programs.batch_sh)
-        return e, programs.run(*programs.args, e)
+        t0 = time.perf_counter()
+        out = programs.run(*programs.args, e)
+        ch.run_call_s = time.perf_counter() - t0
+        return e, out
 
     rows, timing = _pipeline(
         programs, chunks, dispatch, total=len(idx), progress=progress, on_rows=on_rows
