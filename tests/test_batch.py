@@ -196,6 +196,65 @@ def test_rows_csv_round_trips_floats_exactly(tmp_path):
     assert [int(r["index"]) for r in back] == [0, 1] and float(back[1]["x"]) == 0.1 + 0.2
 
 
+def _fake_chunk(indices: np.ndarray, size: int):
+    """(EnvBatch, run outputs) of a chunk as numpy, every environment a success."""
+    from vaufic_jax.scenes.surfaces import FIELDS, Surface
+
+    from vaufic_jax.batch.environments import EnvBatch
+
+    idx = np.concatenate([indices, np.repeat(indices[-1:], size - len(indices))])
+    z = np.zeros(size, np.float32)
+    envs = EnvBatch(
+        index=idx.astype(np.int32), kind=np.zeros(size, np.int32),
+        surface=Surface(**{f: z for f in FIELDS}), start_x_m=z, start_y_m=z,
+        start_clearance_m=z, start_tilt_deg=z, key=np.zeros((size, 2), np.uint32),
+        q0=np.zeros((size, 7), np.float32), ik_pos_err_m=z, ik_rot_err_rad=z,
+        ik_start=z.astype(np.int32), surface_attempts=z.astype(np.int32) + 1,
+        setup_attempt=z.astype(np.int32), start_pad_clearance_m=z + 0.01,
+        setup_code=z.astype(np.int32),
+    )  # fmt: skip
+    out = {k: z + 1.0 for k in (*metrics.METRIC_NAMES, *metrics.LEDGER_NAMES)}
+    out.update({k: np.ones(size, bool) for k in (*REASONS, "success")})
+    out.update({k: np.zeros(size, bool) for k in ("failed", "tank_impedance_crossed",
+                                                   "tank_force_crossed")})  # fmt: skip
+    out["fail_step"] = np.full(size, 300, np.int32)
+    return envs, out
+
+
+def test_pipeline_isolates_a_crashed_chunk_and_streams_rows():
+    """A chunk whose program raises becomes flagged rows with the error; the chunks after it
+    still run; rows arrive through on_rows chunk by chunk and come back sorted."""
+    from types import SimpleNamespace
+
+    from vaufic_jax.batch import running
+
+    size = 4
+    programs = SimpleNamespace(config=CFG, size=size, devices=CFG.resolved_devices())
+    idx = np.arange(10)
+    chunks = [running._Chunk(k, idx[i : i + size], None) for k, i in enumerate(range(0, 10, size))]
+
+    def dispatch(ch):
+        if ch.number == 1:
+            raise RuntimeError("RESOURCE_EXHAUSTED: out of memory")
+        return _fake_chunk(ch.indices, size)
+
+    streamed = []
+    rows, timing = running._pipeline(
+        programs, chunks, dispatch, total=10, progress=False, on_rows=streamed.append
+    )
+    assert [r["index"] for r in rows] == list(range(10))
+    assert [len(b) for b in streamed] == [4, 4, 2]
+    crashed = [r["index"] for r in rows if r["chunk_crashed"]]
+    assert crashed == [4, 5, 6, 7] and timing["n_chunks_crashed"] == 1
+    r = rows[5]
+    assert r["failure_reason"] == "chunk_crashed" and "RESOURCE_EXHAUSTED" in r["chunk_error"]
+    assert not r["success"] and math.isnan(r["force_mae_n"]) and set(r) >= set(rows[0])
+    assert all(rows[i]["success"] for i in (0, 1, 2, 3, 8, 9))
+    assert timing["n_padded"] == 2 and timing["device_idle_s"] >= 0
+    s = summarize(rows)
+    assert s["counts"]["n_chunk_crashed"] == 4 and s["counts"]["n_run"] == 6
+
+
 # ----------------------------------------------------------------------------- rollouts (slow)
 
 
