@@ -33,9 +33,9 @@ case "$cmd" in
   install)
     python3 -m pip install -q --no-index --no-deps --no-compile --no-cache-dir --upgrade \
       --target "$site" .whl/*.whl
-    # The package itself (vaufic_jax.scenes lives in scenes/: a plain PYTHONPATH misses it).
-    python3 -m pip install -q --no-index --no-deps --no-build-isolation --no-cache-dir \
-      --target "$site" .
+    # The package itself, laid out as installed (vaufic_jax.scenes lives in scenes/, so a
+    # plain PYTHONPATH to the checkout misses it; pyproject's setuptools >= 68 may be absent).
+    rm -rf "$site/vaufic_jax" && cp -r vaufic_jax "$site/" && cp -r scenes "$site/vaufic_jax/scenes"
     PYTHONPATH="$site" python3 -c "import jax, mujoco, vaufic_jax.batch; print(jax.devices(), mujoco.__version__)"
     ;;
   batch10k)
