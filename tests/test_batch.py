@@ -253,6 +253,8 @@ def test_pipeline_isolates_a_crashed_chunk_and_streams_rows():
     assert timing["n_padded"] == 2 and timing["device_idle_s"] >= 0
     s = summarize(rows)
     assert s["counts"]["n_chunk_crashed"] == 4 and s["counts"]["n_run"] == 6
+    table = per_kind_table(s)
+    assert "| (in crashed chunks) | 4 |" in table and "| all | 10 | 6 |" in table
 
 
 # ----------------------------------------------------------------------------- rollouts (slow)

@@ -186,6 +186,8 @@ def summarize(
             kinds[k] = {
                 "n": len(rk), "n_success": s, "success_rate": s / len(rk),
                 "n_setup_failed": len(rk) - len(rrk),
+                "n_not_contact_held": sum(not r["ok_contact_held"] for r in rrk),
+                "n_other_failures": sum(r["ok_contact_held"] and not r["success"] for r in rrk),
                 "reasons_failed": {x: sum(not r[x] for r in rrk) for x in REASONS},
             }  # fmt: skip
     dist = {}
@@ -233,24 +235,30 @@ def summarize(
 
 
 def per_kind_table(summary: dict[str, Any]) -> str:
-    """The per-kind success table (markdown) of a summary."""
+    """The per-kind success table (markdown) of a summary: per kind, environments, successes,
+    setup failures, environments that ran but did not hold contact, and environments that
+    held contact but failed another check (joint or torque limits, tanks, loop failure)."""
     lines = [
         "| kind | n | success | rate | setup failed | not contact held | other failures |",
         "|---|---|---|---|---|---|---|",
     ]
+    tot = dict.fromkeys(("n", "n_success", "n_setup_failed", "n_not_contact_held",
+                         "n_other_failures"), 0)  # fmt: skip
     for k, v in summary["per_kind"].items():
-        rf = v["reasons_failed"]
-        other = sum(c for r, c in rf.items() if r not in ("ok_contact_held", "ok_first_contact"))
         lines.append(
             f"| {k} | {v['n']} | {v['n_success']} | {v['success_rate']:.1%} | "
-            f"{v['n_setup_failed']} | {rf['ok_contact_held']} | {other} |"
+            f"{v['n_setup_failed']} | {v['n_not_contact_held']} | {v['n_other_failures']} |"
         )
-    c = summary["counts"]
-    rate = summary["success_rate"] or 0.0
+        for f in tot:
+            tot[f] += v[f]
+    crashed = summary["counts"].get("n_chunk_crashed", 0)
+    if crashed:
+        lines.append(f"| (in crashed chunks) | {crashed} | 0 | 0.0% | - | - | - |")
+        tot["n"] += crashed
+    rate = tot["n_success"] / tot["n"] if tot["n"] else 0.0
     lines.append(
-        f"| all | {c['n']} | {c['n_success']} | {rate:.1%} | {c['n_setup_failed']} | "
-        f"{c['reasons_failed']['ok_contact_held']} | "
-        f"{c['n_run'] - c['n_success'] - c['reasons_failed']['ok_contact_held']} |"
+        f"| all | {tot['n']} | {tot['n_success']} | {rate:.1%} | {tot['n_setup_failed']} | "
+        f"{tot['n_not_contact_held']} | {tot['n_other_failures']} |"
     )
     return "\n".join(lines)
 
