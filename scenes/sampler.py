@@ -208,9 +208,9 @@ def sample_surfaces(
 # Its random stream is JAX's, not numpy's: for the same key it draws other surfaces than
 # `sample_surfaces` (same distributions, tested). Each environment has its own key (its
 # surfaces depend on that key alone); rejection is vectorised: attempt a of every environment
-# draws from fold_in(fold_in(key, 1), a), and each keeps its first valid attempt. The loop over
-# attempts stops when every environment of the batch has one (or after max_attempts, leaving
-# the last draw flagged invalid), so a result never depends on the rest of the batch.
+# draws from fold_in(fold_in(key, 1), a), and each keeps its first valid attempt (after
+# max_attempts, the last draw, flagged invalid). Which pass of the loop draws an attempt
+# depends on the batch; what it draws does not, so a result never depends on the batch.
 
 MAX_ATTEMPTS_BATCHED = 32  # lowest acceptance (cylinders, saddles) ~0.35: 0.65^32 = 1e-6 missed
 _N_U = 8  # uniforms per component draw
@@ -400,20 +400,31 @@ def sample_surfaces_batched(
     attempt_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
     draw = jax.vmap(lambda k, c: _attempt(k, c, kinds, limits))
 
+    # Work in slots: each pass draws the next attempt of up to `slots` pending environments
+    # (lowest index first), so the grid validation, the costly part, runs about as often as
+    # attempts are needed (mean ~1.5 per environment) plus the last passes' empty slots,
+    # rather than n times the largest attempt count in the batch. Environment i's attempts
+    # are still fold_in(attempt key, 0, 1, ...) in order, whichever pass draws them.
+    slots = min(n, max(16, -(-n // 8)))
+
     def cond(c):
         a, found, _, _ = c
-        return (a < max_attempts) & ~jnp.all(found)
+        return jnp.any(~found & (a < max_attempts))
 
     def body(c):
         a, found, v, used = c
-        v_new, ok = draw(jax.vmap(lambda k: jax.random.fold_in(k, a))(attempt_keys), kind)
-        take = ~found
-        v = jnp.where(take[:, None], v_new, v)
-        used = jnp.where(take, a + 1, used)
-        return a + 1, found | ok, v, used
+        pending = ~found & (a < max_attempts)
+        idx = jnp.nonzero(pending, size=slots, fill_value=n)[0]  # n: an empty slot
+        gi = jnp.minimum(idx, n - 1)
+        ai = a[gi]
+        v_new, ok = draw(jax.vmap(jax.random.fold_in)(attempt_keys[gi], ai), kind[gi])
+        v = v.at[idx].set(v_new, mode="drop")  # the last draw stays if none passes
+        found = found.at[idx].set(ok, mode="drop")
+        used = used.at[idx].set(ai + 1, mode="drop")
+        return a.at[idx].set(ai + 1, mode="drop"), found, v, used
 
     init = (
-        jnp.zeros((), jnp.int32),
+        jnp.zeros(n, jnp.int32),
         jnp.zeros(n, bool),
         jnp.broadcast_to(jnp.asarray(_DEFAULT_VECTOR), (n, len(FIELDS))),
         jnp.zeros(n, jnp.int32),

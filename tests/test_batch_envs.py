@@ -100,6 +100,15 @@ def test_batched_sampler_draws_the_numpy_samplers_distributions(sampled):
         assert d.max() / N_DIST < KS_CRIT, f
 
 
+def test_sampled_surface_depends_on_its_key_alone(sampled):
+    """A sub-batch in another order draws exactly the same surfaces for the same keys."""
+    keys = E.stream_keys(jnp.uint32(SEED), jnp.arange(N_DIST), E.STREAM_SURFACE)
+    pick = np.asarray([17, 3, 250, 41, 0, 99])
+    sub = jax.device_get(jax.jit(sampler.sample_surfaces_batched)(keys[pick]))
+    for a, b in zip(jax.tree.leaves(sub), jax.tree.leaves(sampled), strict=True):
+        np.testing.assert_array_equal(a, np.asarray(b)[pick])
+
+
 def test_sampler_rejects_like_the_limits():
     """Limits no draw can meet (radius of curvature >= 0.5 m, cylinders of radius <= 0.4 m)
     give flagged surfaces after max_attempts, not an exception."""
