@@ -1,9 +1,10 @@
 """Throughput of the whole VA-UFIC loop: batched MJX vs the reference loop vs C physics.
 
     python experiments/benchmark.py --out DIR [--batches 1,2,4,...] [--duration 0.5]
-                                    [--vision oracle|jax] [--repeats 1]
+                                    [--vision oracle|jax] [--contact smooth,mujoco] [--repeats 1]
 
-Writes DIR/throughput.json and DIR/throughput.png, all measured in the same run:
+Writes DIR/throughput.json and DIR/throughput_<contact>.png, all measured in the same run,
+for each contact model of --contact (contact.CONTACT_MODELS; both by default):
 - the MJX loop, jit(vmap(rollout)) on the paper's experiment (the same scene in every env),
   env-steps/s per batch size, lowering and compile times apart from run time (the best of
   the runs after the first); memory per batch: XLA's buffers of the compiled program
@@ -16,7 +17,10 @@ Writes DIR/throughput.json and DIR/throughput.png, all measured in the same run:
   the oracle normal, which favours the reference;
 - the physics-only ceiling: `mujoco.rollout` (C, open loop, all cores) on the same model,
   from the reference's final state (in contact, pressing 15 N) with its torque held
-  constant, and from the start (out of contact) with gravity compensation.
+  constant, and from the start (out of contact) with gravity compensation. For "smooth" the
+  model has MuJoCo's constraints switched off, as the loop does, so the ceiling leaves out the
+  contact law itself (open-loop controls cannot apply a state-dependent force): it is an
+  upper bound of what C could do;
   The reference and the ceiling in contact are timed before and after the sweep; the
   summary divides by the faster of the two (the machine's load may change meanwhile);
 - the profile at the best batch: mjx.step alone (a vmapped scan with constant torque, from
@@ -56,6 +60,7 @@ import numpy as np
 from mujoco import mjx
 
 from vaufic_jax import controller, experiment, report, rollout
+from vaufic_jax.contact import CONTACT_MODELS, contact_model, smooth
 from vaufic_jax.policy import paper_policy
 from vaufic_jax.reference import reference_rollout_like
 
@@ -137,12 +142,17 @@ def _timed(compiled, args) -> tuple[float, object]:
     return time.perf_counter() - t, out
 
 
-def _setup(duration_s: float, vision: str):
+def _setup(duration_s: float, vision: str, contact: str):
     surf = experiment.family_surfaces()["paper"]
     cm = experiment.model_for(surf)
     scene = experiment.make_scene(cm, surf)
-    cfg = rollout.LoopConfig(duration_s=duration_s, vision=vision)
+    cfg = rollout.LoopConfig(duration_s=duration_s, vision=vision, contact=contact)
     return cm, scene, controller.make_params(), paper_policy(), cfg
+
+
+def _c_model(cm: mujoco.MjModel, contact: str) -> mujoco.MjModel:
+    """The C model the contact mode's physics runs on (contact.smooth.prepare's C twin)."""
+    return smooth.prepare_c_model(cm) if contact == "smooth" else cm
 
 
 def _batched(tree, n: int):
@@ -151,7 +161,7 @@ def _batched(tree, n: int):
 
 def _loop_program(args):
     """jit(vmap(rollout)) on the paper's experiment at batch args.batch, and its inputs."""
-    cm, scene, params, policy, cfg = _setup(args.duration, args.vision)
+    cm, scene, params, policy, cfg = _setup(args.duration, args.vision, args.contact)
     m = rollout.put_model(cm)
     fn = jax.jit(
         jax.vmap(
@@ -196,7 +206,7 @@ def worker_profile(args, rounds: int = 2) -> dict:
     size, timed in alternation in one process (so both see the same machine load), from the
     contact state and from the free start state in args.state."""
     loop_fn, loop_inputs, cm, cfg = _loop_program(args)
-    m = rollout.put_model(cm)
+    m = rollout.put_model(_c_model(cm, args.contact))
     states = json.loads(pathlib.Path(args.state).read_text())
 
     def data(st):
@@ -218,12 +228,13 @@ def worker_profile(args, rounds: int = 2) -> dict:
     for v in d_in.values():
         _timed(step_c, v)
     times = {"loop": [], "step_contact": [], "step_free": []}
+    dist = None
     for _ in range(rounds):
         times["loop"].append(_timed(loop_c, loop_inputs)[0])
         for k, v in d_in.items():
             t, out = _timed(step_c, v)
             times[f"step_{k}"].append(t)
-            if k == "contact":
+            if k == "contact" and out._impl.contact.dist.shape[-1]:
                 dist = np.asarray(out._impl.contact.dist)[0]
     best = {k: min(v) for k, v in times.items()}
     rate = {k: n * cfg.n_steps / t for k, t in best.items()}
@@ -233,20 +244,14 @@ def worker_profile(args, rounds: int = 2) -> dict:
         times_s=times,
         env_steps_per_s_by_program=rate,
         loop_over_step_time_ratio=best["loop"] / best["step_contact"],
-        penetrating_contacts_at_end=int((dist < 0).sum()),
+        penetrating_contacts_at_end=int((dist < 0).sum()) if dist is not None else None,
     )
 
 
 def _spawn(mode: str, batch: int, args, state_file: pathlib.Path | None = None) -> dict:
     cmd = [sys.executable, __file__, "--worker", mode, "--batch", str(batch)]
-    cmd += [
-        "--duration",
-        str(args.duration),
-        "--vision",
-        args.vision,
-        "--repeats",
-        str(args.repeats),
-    ]
+    cmd += ["--duration", str(args.duration), "--vision", args.vision]
+    cmd += ["--repeats", str(args.repeats), "--contact", args.contact]
     cmd += ["--out", str(args.out)] + (["--state", str(state_file)] if state_file else [])
     env = dict(os.environ, JAX_COMPILATION_CACHE_DIR=str(args.cache_dir))
     t = time.perf_counter()
@@ -322,6 +327,7 @@ def measure_c_ceiling(cm, qpos, ctrl, n_steps: int, nthread: int, nbatch: int) -
 # Report
 # --------------------------------------------------------------------------------------------
 def plot(out: dict, path: pathlib.Path) -> None:
+    """One contact mode's sweep (out: that mode's entry of throughput.json's by_contact)."""
     try:
         import matplotlib
     except ImportError:
@@ -351,7 +357,10 @@ def plot(out: dict, path: pathlib.Path) -> None:
     ax.set(xscale="log", yscale="log", xlabel="batch size (environments)", ylabel="env-steps / s")
     ax.set_xscale("log", base=2)
     cfg = out["config"]
-    ax.set_title(f"Throughput ({out['backend']}), {cfg['duration_s']} s simulated, {cfg['vision']}")
+    ax.set_title(
+        f"Throughput ({out['backend']}), {cfg['duration_s']} s simulated, {cfg['vision']} vision,"
+        f" {out['contact']} contact"
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
 
@@ -379,54 +388,25 @@ def plot(out: dict, path: pathlib.Path) -> None:
     plt.close(fig)
 
 
-def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
-    ap.add_argument("--out", type=pathlib.Path, required=True)
-    ap.add_argument(
-        "--batches", default=None, help=f"comma list (CPU: {CPU_BATCHES}; GPU: {GPU_BATCHES})"
-    )
-    ap.add_argument("--duration", type=float, default=0.5, help="simulated s per measurement")
-    ap.add_argument("--vision", default="oracle", choices=["oracle", "jax"])
-    ap.add_argument("--repeats", type=int, default=1, help="timed runs after the first")
-    ap.add_argument("--threads", type=int, default=os.cpu_count(), help="mujoco.rollout threads")
-    ap.add_argument("--worker-timeout", type=float, default=1800.0, help="s per batch size")
-    ap.add_argument("--no-profile", action="store_true", help="skip mjx.step alone vs the loop")
-    ap.add_argument("--worker", choices=["loop", "profile"], help=argparse.SUPPRESS)
-    ap.add_argument("--batch", type=int, help=argparse.SUPPRESS)
-    ap.add_argument("--state", type=pathlib.Path, help=argparse.SUPPRESS)
-    args = ap.parse_args()
-    if args.worker:
-        res = (worker_loop if args.worker == "loop" else worker_profile)(args)
-        print(_TAG + json.dumps(res), flush=True)
-        return
-
-    args.out.mkdir(parents=True, exist_ok=True)
-    # The workers share a fresh compilation cache: every batch size of the sweep compiles
-    # from scratch (its compile time is real), and the profile's loop at the best batch, a
-    # program the sweep already compiled, loads from it.
-    args.cache_dir = pathlib.Path(tempfile.mkdtemp(prefix="benchmark_jax_cache_"))
-    backend = jax.default_backend()
-    batches = [
-        int(b)
-        for b in (args.batches or (CPU_BATCHES if backend == "cpu" else GPU_BATCHES)).split(",")
-    ]
-    t_start = time.perf_counter()
-    load_before = os.getloadavg()
-    cm, scene, params, policy, cfg = _setup(args.duration, args.vision)
-
-    print(f"reference loop ({cfg.n_steps} steps) ...", flush=True)
+def measure_mode(args, contact: str, batches: list[int]) -> dict:
+    """Reference, C ceiling, MJX sweep and profile for one contact model."""
+    cm, scene, params, policy, cfg = _setup(args.duration, args.vision, contact)
+    c_cm = _c_model(cm, contact)
+    args.contact = contact  # the workers' flag
+    print(f"[{contact}] reference loop ({cfg.n_steps} steps) ...", flush=True)
     ref, ref_traj = measure_reference(cm, scene, params, policy, cfg)
     print(f"  {ref['steps_per_s']:,.0f} steps/s ({ref['us_per_step']:.0f} us/step)", flush=True)
 
     q_contact, tau_contact = ref_traj["q"][-1], ref_traj["tau_nm"][-1]
-    d0 = mujoco.MjData(cm)
+    d0 = mujoco.MjData(c_cm)
     d0.qpos[: len(scene.q0)] = np.asarray(scene.q0)
-    mujoco.mj_forward(cm, d0)
+    mujoco.mj_forward(c_cm, d0)
     nbatch_c = max(16, 4 * args.threads)
+    n = cfg.n_steps
     ceiling = dict(
-        contact=measure_c_ceiling(cm, q_contact, tau_contact, cfg.n_steps, args.threads, nbatch_c),
-        free=measure_c_ceiling(cm, d0.qpos, d0.qfrc_bias, cfg.n_steps, args.threads, nbatch_c),
-        contact_1_thread=measure_c_ceiling(cm, q_contact, tau_contact, cfg.n_steps, 1, 16),
+        contact=measure_c_ceiling(c_cm, q_contact, tau_contact, n, args.threads, nbatch_c),
+        free=measure_c_ceiling(c_cm, d0.qpos, d0.qfrc_bias, n, args.threads, nbatch_c),
+        contact_1_thread=measure_c_ceiling(c_cm, q_contact, tau_contact, n, 1, 16),
     )
     print(
         f"  C ceiling in contact: {ceiling['contact']['env_steps_per_s']:,.0f} env-steps/s",
@@ -434,9 +414,9 @@ def main() -> None:
     )
 
     loop = []
-    for n in batches:
-        print(f"MJX loop, batch {n} ...", flush=True)
-        r = _spawn("loop", n, args)
+    for b in batches:
+        print(f"[{contact}] MJX loop, batch {b} ...", flush=True)
+        r = _spawn("loop", b, args)
         loop.append(r)
         if "error" in r:
             print(f"  failed: {r['error'][-300:]}", flush=True)
@@ -451,7 +431,7 @@ def main() -> None:
     # and compare against the faster of the two (a conservative speedup and fraction).
     ref_after, _ = measure_reference(cm, scene, params, policy, cfg, warm=False)
     ceiling["contact_after_sweep"] = measure_c_ceiling(
-        cm, q_contact, tau_contact, cfg.n_steps, args.threads, nbatch_c
+        c_cm, q_contact, tau_contact, n, args.threads, nbatch_c
     )
     ref = dict(ref_after, before_sweep=ref, after_sweep=dict(ref_after))
     ref["steps_per_s"] = max(ref["before_sweep"]["steps_per_s"], ref_after["steps_per_s"])
@@ -460,35 +440,28 @@ def main() -> None:
         ceiling["contact"], ceiling["contact_after_sweep"], key=lambda c: c["env_steps_per_s"]
     )
     print(
-        f"reference again: {ref_after['steps_per_s']:,.0f} steps/s; "
+        f"[{contact}] reference again: {ref_after['steps_per_s']:,.0f} steps/s; "
         f"C ceiling again: {ceiling['contact_after_sweep']['env_steps_per_s']:,.0f}", flush=True,
     )  # fmt: skip
-
     out = dict(
-        command=" ".join(sys.argv),
-        machine=report.machine(),
-        backend=backend,
-        load_average_before=load_before,
+        contact=contact,
+        backend=jax.default_backend(),
         config=dict(
-            duration_s=cfg.duration_s,
-            n_steps=cfg.n_steps,
-            vision=cfg.vision,
-            record_every=cfg.record_every,
-            batches=batches,
-            repeats=args.repeats,
+            duration_s=cfg.duration_s, n_steps=cfg.n_steps, vision=cfg.vision, contact=contact,
+            record_every=cfg.record_every, batches=batches, repeats=args.repeats,
             scene="paper surface, paper start pose, the same scene in every env",
         ),
         reference=ref,
         c_ceiling=ceiling,
         mjx_loop=loop,
-    )
+    )  # fmt: skip
     if best is not None and not args.no_profile:
-        state_file = args.out / "profile_states.json"
+        state_file = args.out / f"profile_states_{contact}.json"
         state_file.write_text(json.dumps({
             "contact": dict(qpos=q_contact.tolist(), ctrl=tau_contact.tolist()),
             "free": dict(qpos=d0.qpos.tolist(), ctrl=d0.qfrc_bias.tolist()),
         }))  # fmt: skip
-        print(f"profile: mjx.step alone vs the loop, batch {best['batch']} ...", flush=True)
+        print(f"[{contact}] profile: mjx.step alone vs the loop, batch {best['batch']} ...")
         out["profile"] = _spawn("profile", best["batch"], args, state_file)
         state_file.unlink()
     if best is not None:
@@ -513,13 +486,63 @@ def main() -> None:
                 mjx_step_fraction_of_c_ceiling=rate["step_contact"] / c,
             )
         out["summary"] = summary
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--out", type=pathlib.Path, required=True)
+    ap.add_argument(
+        "--batches", default=None, help=f"comma list (CPU: {CPU_BATCHES}; GPU: {GPU_BATCHES})"
+    )
+    ap.add_argument("--duration", type=float, default=0.5, help="simulated s per measurement")
+    ap.add_argument("--vision", default="oracle", choices=["oracle", "jax"])
+    ap.add_argument(
+        "--contact", default="smooth,mujoco",
+        help=f"comma list of contact models ({', '.join(sorted(CONTACT_MODELS))})",
+    )  # fmt: skip
+    ap.add_argument("--repeats", type=int, default=1, help="timed runs after the first")
+    ap.add_argument("--threads", type=int, default=os.cpu_count(), help="mujoco.rollout threads")
+    ap.add_argument("--worker-timeout", type=float, default=1800.0, help="s per batch size")
+    ap.add_argument("--no-profile", action="store_true", help="skip mjx.step alone vs the loop")
+    ap.add_argument("--worker", choices=["loop", "profile"], help=argparse.SUPPRESS)
+    ap.add_argument("--batch", type=int, help=argparse.SUPPRESS)
+    ap.add_argument("--state", type=pathlib.Path, help=argparse.SUPPRESS)
+    args = ap.parse_args()
+    if args.worker:
+        res = (worker_loop if args.worker == "loop" else worker_profile)(args)
+        print(_TAG + json.dumps(res), flush=True)
+        return
+    contacts = args.contact.split(",")
+    for c in contacts:
+        contact_model(c)  # raises ContactConfigError before any measurement
+
+    args.out.mkdir(parents=True, exist_ok=True)
+    # The workers share a fresh compilation cache: every batch size of the sweep compiles
+    # from scratch (its compile time is real), and the profile's loop at the best batch, a
+    # program the sweep already compiled, loads from it.
+    args.cache_dir = pathlib.Path(tempfile.mkdtemp(prefix="benchmark_jax_cache_"))
+    backend = jax.default_backend()
+    batches = [
+        int(b)
+        for b in (args.batches or (CPU_BATCHES if backend == "cpu" else GPU_BATCHES)).split(",")
+    ]
+    t_start = time.perf_counter()
+    out = dict(
+        command=" ".join(sys.argv),
+        machine=report.machine(),
+        backend=backend,
+        load_average_before=os.getloadavg(),
+        by_contact={c: measure_mode(args, c, batches) for c in contacts},
+    )
     out["load_average_after"] = os.getloadavg()
     out["wall_s"] = time.perf_counter() - t_start
     shutil.rmtree(args.cache_dir, ignore_errors=True)
     (args.out / "throughput.json").write_text(json.dumps(out, indent=2))
-    plot(out, args.out / "throughput.png")
-    print(json.dumps(out.get("summary", {}), indent=2))
-    print(f"wrote {args.out / 'throughput.json'} and throughput.png in {out['wall_s']:.0f} s")
+    for c, res in out["by_contact"].items():
+        plot(res, args.out / f"throughput_{c}.png")
+    print(json.dumps({c: r.get("summary", {}) for c, r in out["by_contact"].items()}, indent=2))
+    print(f"wrote {args.out / 'throughput.json'} and the plots in {out['wall_s']:.0f} s")
 
 
 if __name__ == "__main__":

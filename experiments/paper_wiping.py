@@ -25,12 +25,18 @@ import numpy as np
 from tqdm import tqdm
 
 from vaufic_jax import controller, experiment, metrics, plots, render, report
+from vaufic_jax.contact import CONTACT_MODELS
+from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", type=pathlib.Path, required=True)
-    ap.add_argument("--vision", default="open3d", choices=["open3d", "jax", "oracle", "none"])
+    ap.add_argument("--vision", default="open3d", choices=["open3d", *IN_LOOP_MODES])
+    ap.add_argument(
+        "--contact", default=experiment.DEFAULT_CONTACT, choices=sorted(CONTACT_MODELS),
+        help="pad-surface contact model (docs/contact.md)",
+    )  # fmt: skip
     ap.add_argument("--duration", type=float, default=20.0, help="s (the paper: 20)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-ablations", action="store_true")
@@ -41,7 +47,11 @@ def main() -> None:
     paper = experiment.family_surfaces()["paper"]
 
     t0 = time.perf_counter()
-    bar = tqdm(total=1, desc=f"paper experiment ({args.vision} vision)", unit="block")
+    bar = tqdm(
+        total=1,
+        desc=f"paper experiment ({args.vision} vision, {args.contact} contact)",
+        unit="block",
+    )
 
     def progress(i, n):
         bar.total = n
@@ -49,8 +59,8 @@ def main() -> None:
         bar.refresh()
 
     traj, cm, vstats = experiment.run(
-        paper, params=params, vision=args.vision, duration_s=args.duration, seed=args.seed,
-        progress=progress,
+        paper, params=params, vision=args.vision, contact=args.contact, duration_s=args.duration,
+        seed=args.seed, progress=progress,
     )  # fmt: skip
     traj = jax.tree.map(np.asarray, traj)
     bar.close()
@@ -62,6 +72,7 @@ def main() -> None:
         "machine": report.machine(),
         "command": "python experiments/paper_wiping.py " + " ".join(sys.argv[1:]),
         "vision": args.vision,
+        "contact": args.contact,
         "wall_time_s": wall,
         "main": main_m,
         "paper": metrics.PAPER,
@@ -78,13 +89,14 @@ def main() -> None:
         out["ablations"] = {"vision": bv}
         for name, opts in tqdm(experiment.ABLATIONS.items(), desc="ablations"):
             tr, _, _ = experiment.run(
-                paper, params=params, options=opts, vision=bv, duration_s=args.duration,
-                seed=args.seed,
+                paper, params=params, options=opts, vision=bv, contact=args.contact,
+                duration_s=args.duration, seed=args.seed,
             )  # fmt: skip
             out["ablations"][name] = metrics.trajectory_metrics(jax.tree.map(np.asarray, tr))
         fam = experiment.family_surfaces()
         tb = jax.tree.map(np.asarray, experiment.run_batch(
-            list(fam.values()), params=params, vision=bv, duration_s=args.duration, seed=args.seed
+            list(fam.values()), params=params, vision=bv, contact=args.contact,
+            duration_s=args.duration, seed=args.seed,
         ))  # fmt: skip
         out["surfaces"] = {"vision": bv}
         for i, (name, surf) in enumerate(fam.items()):

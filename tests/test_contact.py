@@ -291,3 +291,28 @@ def test_static_compression_matches_the_mujoco_pad_in_the_closed_loop():
     np.testing.assert_allclose([f_mj, f_sm], 15.0, atol=0.1)
     assert abs(comp_mj / MUJOCO_PAD_COMPRESSION_M - 1) < 0.1  # the constant above is current
     assert abs(comp_sm / comp_mj - 1.0) < 0.2
+
+
+def test_joint_stops_push_back_beyond_the_range_and_match_numpy():
+    """The smooth model's joint stops: ~0 inside the range, a restoring spring beyond it,
+    a damper that only opposes motion there; JAX vs numpy on random states (float64)."""
+    q_range = np.asarray(robot.load_model().jnt_range[:7], float)
+    rng = np.random.default_rng(1)
+    with jax.enable_x64(True):
+        f = jax.jit(lambda q, qd: smooth.joint_stop_torque(P, q, qd, jnp.asarray(q_range)))
+        mid = q_range.mean(1)
+        inside = np.asarray(f(jnp.asarray(mid), jnp.ones(7)))
+        assert np.abs(inside).max() < 1e-6  # N m: ~0.3 rad from the limits
+        beyond = np.asarray(f(jnp.asarray(q_range[:, 1] + 0.05), jnp.zeros(7)))
+        w = P.joint_stop_width_rad  # spring k w softplus(excess / w) ~ k excess beyond 3 w
+        spring = P.joint_stop_stiffness_nm_rad * w * np.logaddexp(0.0, 0.05 / w)
+        np.testing.assert_allclose(beyond, -spring, rtol=1e-9)
+        assert abs(spring / (P.joint_stop_stiffness_nm_rad * 0.05) - 1) < 2e-3
+        moving_out = np.asarray(f(jnp.asarray(q_range[:, 1] + 0.05), jnp.ones(7)))
+        assert np.all(moving_out < beyond)
+        for _ in range(20):
+            q = rng.uniform(q_range[:, 0] - 0.1, q_range[:, 1] + 0.1)
+            qd = rng.normal(0, 1, 7)
+            got = np.asarray(f(jnp.asarray(q), jnp.asarray(qd)))
+            want = numpy_contact.joint_stop_torque(C_NP, q, qd, q_range)
+            np.testing.assert_allclose(got, want, rtol=LAW_RTOL, atol=1e-12)

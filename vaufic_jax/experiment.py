@@ -19,8 +19,10 @@ import numpy as np
 
 from vaufic_jax import robot, sensing
 from vaufic_jax.controller import ControllerOptions
-from vaufic_jax.rollout import Scene
+from vaufic_jax.rollout import DEFAULT_CONFIG, Scene
 from vaufic_jax.scenes import grid, surfaces
+
+DEFAULT_CONTACT = DEFAULT_CONFIG.contact
 
 
 @dataclasses.dataclass(frozen=True)
@@ -102,6 +104,7 @@ def run(
     params=None,
     options: ControllerOptions | None = None,
     vision: str = "jax",
+    contact: str = DEFAULT_CONTACT,
     duration_s: float = 20.0,
     seed: int = 0,
     start: StartPose = StartPose(),
@@ -110,6 +113,7 @@ def run(
     """One run of the experiment on `surface`: (trajectory, C model, host vision stats or None).
 
     vision: "open3d" (host pipeline beside the loop, as in the paper), "jax", "oracle", "none".
+    contact: a model of `contact.CONTACT_MODELS` ("smooth" or "mujoco").
     """
     from vaufic_jax import controller, rollout, rollout_host
     from vaufic_jax.policy import paper_policy
@@ -120,12 +124,16 @@ def run(
     scene = make_scene(cm, surface, start)
     key = jax.random.PRNGKey(seed)
     if vision == "open3d":
-        config = rollout.LoopConfig(duration_s=duration_s, vision="external", options=options)
+        config = rollout.LoopConfig(
+            duration_s=duration_s, vision="external", options=options, contact=contact
+        )
         traj, stats = rollout_host.rollout_host_vision(
             params, scene, paper_policy(), key, model=cm, config=config, progress=progress
         )
         return traj, cm, stats
-    config = rollout.LoopConfig(duration_s=duration_s, vision=vision, options=options)
+    config = rollout.LoopConfig(
+        duration_s=duration_s, vision=vision, options=options, contact=contact
+    )
     m = rollout.put_model(cm)
     fn = jax.jit(lambda p, s, k: rollout.rollout(p, s, paper_policy(), k, model=m, config=config))
     return fn(params, scene, key), cm, None
@@ -137,6 +145,7 @@ def run_batch(
     params=None,
     options: ControllerOptions | None = None,
     vision: str = "jax",
+    contact: str = DEFAULT_CONTACT,
     duration_s: float = 20.0,
     seed: int = 0,
     start: StartPose = StartPose(),
@@ -152,7 +161,9 @@ def run_batch(
     batch = jax.tree.map(lambda *a: jnp.stack(a), *scenes)
     keys = jax.random.split(jax.random.PRNGKey(seed), len(surface_list))
     m = rollout.put_model(robot.load_model())
-    config = rollout.LoopConfig(duration_s=duration_s, vision=vision, options=options)
+    config = rollout.LoopConfig(
+        duration_s=duration_s, vision=vision, options=options, contact=contact
+    )
     fn = jax.jit(
         jax.vmap(
             lambda p, s, k: rollout.rollout(p, s, paper_policy(), k, model=m, config=config),

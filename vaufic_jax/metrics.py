@@ -1,7 +1,9 @@
 """The paper's performance metrics (Sec. III-C) from a `Trajectory` (numpy, host side).
 
 Motion: desired vs actual ee position in the base frame (paper Fig. 3b), MAE and RMSE per
-axis. Force: the measured force along ee z (the robot's own estimate, as on the Panda) vs
+axis. Contact: the true normal force's peak within SETTLE_S of the first contact (the
+impact), its minimum and the RMSE of the true and measured force from SETTLE_S after the
+first contact on (sampled at the trajectory's record rate). Force: the measured force along ee z (the robot's own estimate, as on the Panda) vs
 the desired 15 N shaped by rho_frc (paper Fig. 3c). Both over the whole run, as the paper
 reports them, and also over the samples in contact. Alignment: angle between the tool axis
 (ee z) and the true surface normal (into the surface) while in contact.
@@ -22,6 +24,9 @@ PAPER: dict[str, Any] = {
     "vision_fps": 3.0,
     "vision_latency_ms": 300.0,
 }
+
+
+SETTLE_S = 0.5  # s after the first contact: the impact window
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -56,6 +61,9 @@ def trajectory_metrics(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
     fmae, frmse = _mae_rmse(f_err)
     fmae_c, frmse_c = _mae_rmse(f_err[contact])
     ftmae, ftrmse = _mae_rmse(f_err_true)
+    settled = tr["t_s"] >= (tr["t_s"][first] + SETTLE_S if contact.any() else np.inf)
+    impact = (np.arange(len(contact)) >= first) & ~settled
+    f_n_true = tr["f_true_ee"][:, force_axis]
 
     tool_z = tr["R_0_ee"][:, :, 2]
     align = _angle_deg(tool_z, -tr["surface_normal_0"])[contact]
@@ -75,6 +83,10 @@ def trajectory_metrics(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
         "force_rmse_in_contact_n": float(frmse_c),
         "force_true_mae_n": float(ftmae),
         "force_true_rmse_n": float(ftrmse),
+        "force_rmse_settled_n": float(_mae_rmse(f_err[settled])[1]),
+        "force_true_rmse_settled_n": float(_mae_rmse(f_err_true[settled])[1]),
+        "force_true_min_settled_n": float(f_n_true[settled].min()) if settled.any() else None,
+        "impact_peak_n": float(f_n_true[impact].max()) if impact.any() else None,
         "observer_error_rms_n": float(
             np.sqrt(np.mean((tr["f_ext_ee"][:, :3] - tr["f_true_ee"][:, :3]) ** 2))
         ),

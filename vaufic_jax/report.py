@@ -48,6 +48,9 @@ _ROWS = [
     ("force MAE [N] (measured vs rho_frc f_d)", lambda m: m["force_mae_n"], "~2"),
     ("force RMSE [N]", lambda m: m["force_rmse_n"], "~3"),
     ("force MAE, true contact force [N]", lambda m: m["force_true_mae_n"], "-"),
+    ("force RMSE measured / true, from 0.5 s after first contact [N]", lambda m: [m["force_rmse_settled_n"], m["force_true_rmse_settled_n"]], "-"),
+    ("true normal force min, from 0.5 s after first contact [N]", lambda m: m["force_true_min_settled_n"], "-"),
+    ("impact peak, true normal force [N]", lambda m: m["impact_peak_n"], "-"),
     ("S_t,i min / max [J]", lambda m: [m["tank_impedance_j"]["min"], m["tank_impedance_j"]["max"]], "> 1 / <= 32"),
     ("S_t,f min / max [J]", lambda m: [m["tank_force_j"]["min"], m["tank_force_j"]["max"]], "stays at 2"),
     ("contact loss after first contact", lambda m: m["contact_loss_fraction"], "-"),
@@ -80,6 +83,7 @@ def metrics_markdown(out: dict[str, Any]) -> str:
         "",
         f"`{out['command']}` on {mach['cpu']} ({mach['cores']} cores), {mach['date']}, "
         f"jax {mach['jax']}, mujoco {mach['mujoco']}; vision: {out['vision']}; "
+        f"contact: {out.get('contact', 'mujoco')}; "
         f"wall time {out['wall_time_s']:.0f} s.",
         "",
         metrics_table({"VA-UFIC (this run)": out["main"]}),

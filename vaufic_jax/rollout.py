@@ -78,7 +78,7 @@ class LoopConfig:
     checkpoint: bool = static_field(default=False)
     truncate_steps: int = static_field(default=0)
     options: ControllerOptions = static_field(default=ControllerOptions())
-    contact: str = static_field(default="mujoco")
+    contact: str = static_field(default="smooth")
     smooth_contact: SmoothContactParams = static_field(default=SmoothContactParams())
 
     @property

@@ -24,10 +24,10 @@ from vaufic_jax.robot import N_JOINTS
 
 def advance(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     """The rest of mjx.step after fwd_position/fwd_velocity: actuation, acceleration,
-    constraint solve, Euler integration."""
+    constraint solve (skipped without constraint rows, as mjx.forward does), Euler."""
     d = mjx.fwd_actuation(m, d)
     d = mjx.fwd_acceleration(m, d)
-    d = mjx.solve(m, d)
+    d = mjx.solve(m, d) if d._impl.efc_J.size else d.replace(qacc=d.qacc_smooth)
     return mjx.euler(m, d)
 
 
@@ -40,7 +40,9 @@ def _mujoco_step(m, d, surface, kin, params):
 def _smooth_step(m, d, surface, kin, params: SmoothContactParams):
     p, R, J, v = kin
     w_on_robot_0 = smooth.contact_wrench(params, surface, p, R, v)
-    qfrc = jnp.zeros_like(d.qfrc_applied).at[:N_JOINTS].set(J.T @ w_on_robot_0)
+    q, qd = d.qpos[:N_JOINTS], d.qvel[:N_JOINTS]
+    stops = smooth.joint_stop_torque(params, q, qd, m.jnt_range[:N_JOINTS])
+    qfrc = jnp.zeros_like(d.qfrc_applied).at[:N_JOINTS].set(J.T @ w_on_robot_0 + stops)
     d = advance(m, d.replace(qfrc_applied=qfrc))
     return d, -w_on_robot_0
 

@@ -1,6 +1,14 @@
 """A smooth, differentiable, passive pad-surface contact against the scene's analytic surface.
 
-MuJoCo's height-field contact is switched off (`prepare`); instead the pad's face, N points
+This model replaces MuJoCo's constraint solver altogether (`prepare` switches its contacts
+and joint limits off, so MJX solves nothing): the pad-surface contact below, and smooth
+joint stops (`joint_stop_torque`). Why no solver at all: with no constraint active, MJX's
+single Newton iteration searches along a direction that is zero up to rounding, and its
+line search divides by the direction's curvature (solver._linesearch: alpha = -deriv_0 /
+deriv_1); the forward value survives, but reverse mode returns NaN (measured: the paper's
+experiment, smooth law, NaN gradients from 3 s on, at a varying ~10 % of the steps).
+
+The pad's face, N points
 in the ee frame, is pressed against the true surface h(x, y) of `scenes.surfaces` (not the
 height-field grid) by a penalty force, applied to the robot through MJX's
 `qfrc_applied = J_ee^T w` (docs/contact.md has the derivations and measurements). Per point
@@ -45,15 +53,22 @@ Choices (the numbers are the defaults of `SmoothContactParams`, measured in docs
 - The pad face: a centre point and a ring of n_points - 1 points at pad_radius_m = 20 mm in
   the contact plane (ee z = 0). A tilted pad feels a restoring moment from the ring; the
   patch is continuous as the pad slides because the surface is.
+- Joint stops: beyond each joint's range a spring k_q = 500 N m/rad with a softplus
+  activation of width 0.01 rad and a damper c_q = 5 N m s/rad gated by the same activation's
+  slope: passive (a potential plus dissipation), stiff enough to hold the arm's 87 N m motors
+  within 0.2 rad, and explicit-Euler stable on the Panda's distal links (inertia >= 0.01 kg
+  m^2: sqrt(k_q / I) dt = 0.22, c_q dt / I = 0.5).
 """
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import math
 
 import jax
 import jax.numpy as jnp
+import mujoco
 from mujoco import mjx
 
 from vaufic_jax.contact.types import ContactConfigError
@@ -71,6 +86,7 @@ class SmoothContactParams:
     slip_reg_m_s: regularising slip speed v_s, m/s.
     n_points: points of the pad face (centre + ring of n_points - 1), >= 4.
     pad_radius_m: radius of the ring, m.
+    joint_stop_*: the joint stops beyond each joint's range (N m/rad, rad, N m s/rad).
     """
 
     stiffness_n_m: float = 24_000.0
@@ -80,6 +96,9 @@ class SmoothContactParams:
     slip_reg_m_s: float = 0.01
     n_points: int = 7
     pad_radius_m: float = 0.02
+    joint_stop_stiffness_nm_rad: float = 500.0
+    joint_stop_width_rad: float = 0.01
+    joint_stop_damping_nms_rad: float = 5.0
 
     def validate(self) -> SmoothContactParams:
         positive = {
@@ -87,11 +106,18 @@ class SmoothContactParams:
             "activation_width_m": self.activation_width_m,
             "slip_reg_m_s": self.slip_reg_m_s,
             "pad_radius_m": self.pad_radius_m,
+            "joint_stop_stiffness_nm_rad": self.joint_stop_stiffness_nm_rad,
+            "joint_stop_width_rad": self.joint_stop_width_rad,
         }
         for name, v in positive.items():
             if not (math.isfinite(v) and v > 0):
                 raise ContactConfigError(f"{name} must be a finite number > 0, got {v!r}")
-        for name, v in (("hc_damping_s_m", self.hc_damping_s_m), ("friction_mu", self.friction_mu)):
+        nonneg = (
+            ("hc_damping_s_m", self.hc_damping_s_m),
+            ("friction_mu", self.friction_mu),
+            ("joint_stop_damping_nms_rad", self.joint_stop_damping_nms_rad),
+        )
+        for name, v in nonneg:
             if not (math.isfinite(v) and v >= 0):
                 raise ContactConfigError(f"{name} must be a finite number >= 0, got {v!r}")
         if isinstance(self.n_points, bool) or not isinstance(self.n_points, int):
@@ -175,10 +201,36 @@ def wrench_on_robot_0(forces: PointForces, p_0_ee: jax.Array) -> jax.Array:
     return jnp.concatenate([forces.f_0.sum(0), moment])
 
 
+def joint_stop_torque(
+    params: SmoothContactParams, q: jax.Array, qd: jax.Array, q_range: jax.Array
+) -> jax.Array:
+    """Torque (7,) N m of the smooth joint stops at q, qd (7,) for ranges q_range (7, 2) rad:
+    k w softplus(excess / w) against each excess beyond the range, plus c sigmoid(excess / w)
+    qd (module docstring)."""
+    w = params.joint_stop_width_rad
+    over = (q - q_range[:, 1]) / w  # > 0 beyond the upper limit
+    under = (q_range[:, 0] - q) / w  # > 0 beyond the lower limit
+    k, c = params.joint_stop_stiffness_nm_rad, params.joint_stop_damping_nms_rad
+    spring = k * w * (jax.nn.softplus(under) - jax.nn.softplus(over))
+    return spring - c * (jax.nn.sigmoid(over) + jax.nn.sigmoid(under)) * qd
+
+
+# What this model switches off in MuJoCo: the pad-surface contacts (the scene's only ones)
+# and the joint limits, i.e. every constraint row.
+DISABLED = mujoco.mjtDisableBit.mjDSBL_CONTACT | mujoco.mjtDisableBit.mjDSBL_LIMIT
+
+
 def prepare(m: mjx.Model) -> mjx.Model:
-    """Switch MuJoCo's contacts off (the pad-surface pairs are the only ones in the scene):
-    no contacts are allocated, collided or solved for."""
-    return m.replace(opt=m.opt.replace(disableflags=m.opt.disableflags | mjx.DisableBit.CONTACT))
+    """The MJX model without constraint rows (`DISABLED`): MJX's solver is skipped
+    (`contact.advance`)."""
+    return m.replace(opt=m.opt.replace(disableflags=m.opt.disableflags | int(DISABLED)))
+
+
+def prepare_c_model(cm: mujoco.MjModel) -> mujoco.MjModel:
+    """`prepare` for a C model (the reference loop, the benchmark's C ceiling): a copy."""
+    cm = copy.deepcopy(cm)
+    cm.opt.disableflags |= int(DISABLED)
+    return cm
 
 
 def contact_wrench(

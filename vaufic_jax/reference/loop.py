@@ -22,9 +22,10 @@ oracle mode: normal into the surface, l_s = 0), "none" keeps theta = l_s = 0. A 
 captured at k % period == 0 and released at capture + latency.
 
 Contact: "mujoco" is C MuJoCo's collision of the pad spheres with the height field (MJX has
-its own, with 2-3 duplicate contacts per sphere); "smooth" switches MuJoCo's contact off
-(mjDSBL_CONTACT) and applies `numpy_contact`'s wrench (the smooth model written again in
-numpy) as qfrc_applied = J^T w before the step, as `contact.smooth` does in the MJX loop.
+its own, with 2-3 duplicate contacts per sphere); "smooth" switches MuJoCo's contact and joint limits
+off (contact.smooth.DISABLED) and applies `numpy_contact`'s wrench and joint stops (the
+smooth model written again in numpy) as qfrc_applied = J^T w + tau_stops before the step,
+as `contact.smooth` does in the MJX loop.
 
 Differences from the MJX loop, by design: float64 everywhere (the library runs float32);
 torque-sensor noise, when asked for, from numpy's generator (not JAX's stream); a failed
@@ -45,6 +46,7 @@ import numpy as np
 
 from vaufic_jax import robot
 from vaufic_jax.contact import CONTACT_MODELS, SmoothContactParams
+from vaufic_jax.contact import smooth as smooth_contact_model
 from vaufic_jax.contact.smooth import DEFAULT_PARAMS as DEFAULT_SMOOTH_CONTACT
 from vaufic_jax.controller import ControllerOptions, ControllerParams
 from vaufic_jax.policy import WipingPolicy
@@ -157,7 +159,7 @@ def reference_rollout(
 
     m = _with_surface(model, surface)
     if smooth:
-        m.opt.disableflags |= mujoco.mjtDisableBit.mjDSBL_CONTACT
+        m = smooth_contact_model.prepare_c_model(m)
     S = npc.as_float64_dict(surface)
     ids = robot.robot_ids(m)
     ee, pads = ids.ee_site, np.asarray(ids.pad_geoms)
@@ -231,7 +233,8 @@ def reference_rollout(
         d.ctrl[:nj] = tau
         if smooth:
             w_on_robot_0 = numpy_contact.contact_wrench_on_robot_0(C, S, p, R, v)
-            d.qfrc_applied[:nj] = J.T @ w_on_robot_0
+            stops = numpy_contact.joint_stop_torque(C, q_k, qd_k, m.jnt_range[:nj])
+            d.qfrc_applied[:nj] = J.T @ w_on_robot_0 + stops
         mujoco.mj_forwardSkip(m, d, mujoco.mjtStage.mjSTAGE_VEL, 1)
         mujoco.mj_Euler(m, d)
 

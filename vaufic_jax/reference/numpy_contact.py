@@ -93,6 +93,19 @@ def penetration_and_gradient(S: dict[str, Any], p_0: np.ndarray) -> tuple[np.nda
     return gap * n_z, np.column_stack([d_xy, -n_z])
 
 
+def joint_stop_torque(
+    C: dict[str, Any], q: np.ndarray, qd: np.ndarray, q_range: np.ndarray
+) -> np.ndarray:
+    """The smooth joint stops (7,) N m beyond q_range (7, 2): k w log(1 + e^(excess / w))
+    against the excess, and c qd / (1 + e^(-excess / w)) against the motion."""
+    w = float(C["joint_stop_width_rad"])
+    k, c = float(C["joint_stop_stiffness_nm_rad"]), float(C["joint_stop_damping_nms_rad"])
+    over, under = (q - q_range[:, 1]) / w, (q_range[:, 0] - q) / w
+    spring = k * w * (np.logaddexp(0.0, under) - np.logaddexp(0.0, over))
+    gate = 1.0 / (1.0 + np.exp(-over)) + 1.0 / (1.0 + np.exp(-under))
+    return spring - c * gate * qd
+
+
 def pad_points_ee(C: dict[str, Any]) -> np.ndarray:
     """(n, 3): the centre and a ring of n - 1 points at pad_radius_m, ee frame."""
     n_ring = int(C["n_points"]) - 1
