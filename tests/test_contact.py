@@ -20,7 +20,7 @@ from vaufic_jax.scenes import sampler, surfaces
 
 from vaufic_jax import contact, controller, experiment, robot, rollout
 from vaufic_jax.contact import smooth
-from vaufic_jax.policy import WipingPolicy
+from vaufic_jax.policy import WipingPolicy, paper_policy
 from vaufic_jax.reference import numpy_contact, numpy_controller
 from vaufic_jax.reference.loop import reference_rollout
 
@@ -316,3 +316,29 @@ def test_joint_stops_push_back_beyond_the_range_and_match_numpy():
             got = np.asarray(f(jnp.asarray(q), jnp.asarray(qd)))
             want = numpy_contact.joint_stop_torque(C_NP, q, qd, q_range)
             np.testing.assert_allclose(got, want, rtol=LAW_RTOL, atol=1e-12)
+
+
+@pytest.mark.slow
+def test_gradients_are_finite_on_every_surface_kind():
+    """The tuner's kind of gradient (smooth law, smooth contact, d loss / d log K_max) on one
+    sampled scene of each kind, 2 s: through the fall, the impact and the pressing, with
+    vision re-alignment running. Finite everywhere (MJX's solver gave NaN here: contact.smooth)."""
+    scenes = [experiment.make_scene(experiment.model_for(s), s) for s in _one_surface_per_kind(100)]
+    batch = jax.tree.map(lambda *a: jnp.stack(a), *scenes)
+    m = rollout.put_model(robot.load_model())
+    opts = controller.ControllerOptions(smoothing=controller.Smoothing(enabled=True))
+    cfg = rollout.LoopConfig(duration_s=2.0, vision="oracle", options=opts, checkpoint=True)
+    params = controller.make_params()
+
+    def loss(log_k, scene):
+        p = params.replace(K_max_ee=params.K_max_ee * jnp.exp(log_k))
+        tr = rollout.rollout(p, scene, paper_policy(), jax.random.PRNGKey(0), model=m, config=cfg)
+        f = jnp.mean((tr.f_ext_ee[:, 2] - tr.rho_frc * tr.f_d_ee[:, 2]) ** 2)
+        return f + 1e4 * jnp.mean(jnp.sum((tr.p_0_ee - tr.p_0_d) ** 2, -1))
+
+    value, grad = jax.jit(jax.vmap(jax.value_and_grad(loss), in_axes=(None, 0)))(
+        jnp.zeros(6), batch
+    )
+    assert np.all(np.isfinite(np.asarray(value)))
+    assert np.all(np.isfinite(np.asarray(grad))), np.asarray(grad)
+    assert np.all(np.abs(np.asarray(grad)).max(axis=1) > 0)  # the gains do act
