@@ -47,6 +47,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vaufic_jax._pytree import pytree_dataclass
+from vaufic_jax.errors import Error
 
 from .grid import (
     BASE_M,
@@ -66,7 +67,7 @@ HFIELD_SIZE = (SIZE_X_M / 2, SIZE_Y_M / 2, ELEVATION_M, BASE_M)
 VALIDATION_REFINE = 2
 
 
-class InvalidSurfaceError(ValueError):
+class InvalidSurfaceError(Error, ValueError):
     """Surface parameters that are physically absurd, leave [0, ELEVATION_M], or are out of reach."""
 
 

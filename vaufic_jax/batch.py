@@ -55,6 +55,7 @@ from jax.sharding import PartitionSpec as P
 
 from vaufic_jax import experiment, metrics, report, robot, rollout, sensing
 from vaufic_jax.controller import ControllerOptions, ControllerParams, make_params
+from vaufic_jax.errors import Error
 from vaufic_jax.policy import paper_policy
 from vaufic_jax.scenes import KINDS, sample_surfaces
 from vaufic_jax.scenes.surfaces import FIELDS as SURFACE_FIELDS
@@ -69,7 +70,7 @@ DEFAULT_OBSERVER_NOISE_NM = 0.05
 BATCH_AXIS = "batch"
 
 
-class BatchConfigError(ValueError):
+class BatchConfigError(Error, ValueError):
     """Inconsistent batch-evaluation settings (sizes, seeds, devices, jitter, criteria)."""
 
 

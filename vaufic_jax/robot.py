@@ -23,6 +23,7 @@ import mujoco
 import numpy as np
 from mujoco import mjx
 
+from vaufic_jax.errors import Error
 from vaufic_jax.scenes import grid
 
 _MJCF_DIR = pathlib.Path(str(importlib.resources.files("vaufic_jax.scenes") / "mjcf"))
@@ -57,15 +58,15 @@ P_0_EE_READY = np.array([grid.P_0_SURFACE[0], grid.P_0_SURFACE[1], 0.10])
 Q_READY = np.array([0.0, 0.3730, 0.0, -2.2222, 0.0, 2.5952, 0.0])
 
 
-class HeightFieldError(ValueError):
+class HeightFieldError(Error, ValueError):
     """Height-field data of the wrong shape or range, or a scene that does not match `grid`."""
 
 
-class RobotInputError(ValueError):
+class RobotInputError(Error, ValueError):
     """A pose, configuration or option given to the robot functions is malformed."""
 
 
-class UnreachableError(ValueError):
+class UnreachableError(Error, ValueError):
     """`solve_ik` found no configuration within the joint limits that reaches the pose."""
 
 

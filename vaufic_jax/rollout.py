@@ -33,6 +33,7 @@ from vaufic_jax._pytree import pytree_dataclass, static_field
 from vaufic_jax.controller import ControllerOptions, ControllerParams, Sensed
 from vaufic_jax.controller import init as controller_init
 from vaufic_jax.controller import step as controller_step
+from vaufic_jax.errors import Error
 from vaufic_jax.policy import WipingPolicy
 from vaufic_jax.scenes import grid, surfaces
 from vaufic_jax.vision import pipeline_jax
@@ -42,7 +43,7 @@ from vaufic_jax.vision.depth_noise import DepthNoiseParams
 VisionMode = Literal["jax", "oracle", "none", "external"]
 
 
-class LoopConfigError(ValueError):
+class LoopConfigError(Error, ValueError):
     """The loop's configuration is inconsistent (rates, latencies, durations)."""
 
 

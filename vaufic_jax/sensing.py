@@ -41,13 +41,14 @@ import numpy as np
 from mujoco import mjx
 
 from vaufic_jax._pytree import pytree_dataclass
+from vaufic_jax.errors import Error
 from vaufic_jax.robot import N_JOINTS, robot_ids
 
 DEFAULT_OBSERVER_GAIN_PER_S = 100.0  # K_O: 10 ms time constant, K_O dt = 0.1 at 1 kHz
 DEFAULT_WRENCH_DAMPING = 1e-3  # lambda of the damped pseudo-inverse of J^T (m or 1)
 
 
-class SensingInputError(ValueError):
+class SensingInputError(Error, ValueError):
     """Observer parameters or sensing inputs that are out of range or misshapen."""
 
 

@@ -109,11 +109,12 @@ import optax
 
 from vaufic_jax import controller, experiment, metrics, robot, rollout
 from vaufic_jax.controller import ControllerOptions, ControllerParams, Smoothing
+from vaufic_jax.errors import Error
 from vaufic_jax.policy import WipingPolicy, paper_policy
 from vaufic_jax.scenes import sample_surfaces, unstack
 
 
-class TuningError(ValueError):
+class TuningError(Error, ValueError):
     """Bad tuner input: unknown parameter names, bounds, loss weights or a stale checkpoint."""
 
 

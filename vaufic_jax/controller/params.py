@@ -11,9 +11,10 @@ import numpy as np
 
 from vaufic_jax._pytree import pytree_dataclass, static_field
 from vaufic_jax.controller.switches import Smoothing
+from vaufic_jax.errors import Error
 
 
-class InvalidParameterError(ValueError):
+class InvalidParameterError(Error, ValueError):
     """A controller parameter is outside the range where the paper's law is defined."""
 
 

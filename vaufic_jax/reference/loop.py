@@ -40,6 +40,7 @@ import numpy as np
 
 from vaufic_jax import robot
 from vaufic_jax.controller import ControllerOptions, ControllerParams
+from vaufic_jax.errors import Error
 from vaufic_jax.policy import WipingPolicy
 from vaufic_jax.reference import numpy_controller as npc
 from vaufic_jax.rollout import CONTACT_FORCE_N, LoopConfig, Scene
@@ -52,7 +53,7 @@ VISION_MODES = ("oracle", "none")
 DEFAULT_OPTIONS = ControllerOptions()
 
 
-class ReferenceLoopError(ValueError):
+class ReferenceLoopError(Error, ValueError):
     """The reference loop's inputs are inconsistent or ask for what it does not implement."""
 
 

@@ -30,13 +30,14 @@ from typing import Any
 
 import numpy as np
 
+from vaufic_jax.errors import Error
 from vaufic_jax.vision.camera import CameraIntrinsics
-from vaufic_jax.vision.types import VisionOutput
+from vaufic_jax.vision.types import VisionConfigError, VisionOutput
 
 _STOP = object()
 
 
-class VisionRunnerError(RuntimeError):
+class VisionRunnerError(Error, RuntimeError):
     """The runner is closed, or a poll timed out waiting for a worker."""
 
 
@@ -83,7 +84,9 @@ class AsyncVisionRunner:
         poll_timeout_s: float = 60.0,
     ) -> None:
         if configured_latency_s < 0 or max_pending < 1 or poll_timeout_s <= 0:
-            raise ValueError("need configured_latency_s >= 0, max_pending >= 1, poll_timeout_s > 0")
+            raise VisionConfigError(
+                "need configured_latency_s >= 0, max_pending >= 1, poll_timeout_s > 0"
+            )
         self._preprocess = preprocess
         self._estimate = estimate
         self.configured_latency_s = float(configured_latency_s)

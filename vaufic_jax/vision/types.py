@@ -12,9 +12,10 @@ import jax
 import jax.numpy as jnp
 
 from vaufic_jax._pytree import pytree_dataclass
+from vaufic_jax.errors import Error
 
 
-class VisionConfigError(ValueError):
+class VisionConfigError(Error, ValueError):
     """A vision parameter, intrinsic or input shape is invalid (raised before any jit)."""
 
 
