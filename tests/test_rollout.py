@@ -72,6 +72,13 @@ def test_healthy_env_runs_and_makes_contact(setup):
     assert abs(f_z.mean() - 15.0) < 1.5  # the force loop holds the paper's 15 N
 
 
+def test_loop_runs_in_float32_by_default(setup):
+    """Without jax_enable_x64 every float of the loop is float32 (float64 when the user
+    enables x64: tests/test_import.py)."""
+    floats = {k: v.dtype for k, v in vars(setup["traj"]).items() if v.dtype.kind == "f"}
+    assert len(floats) >= 18 and set(floats.values()) == {np.dtype(np.float32)}, floats
+
+
 def test_nan_env_is_flagged_and_frozen(setup):
     tr = setup["traj"]
     assert not tr.failed[0] and tr.failed[1]

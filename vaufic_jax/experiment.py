@@ -18,6 +18,7 @@ import mujoco
 import numpy as np
 
 from vaufic_jax import robot, sensing
+from vaufic_jax._dtypes import default_float
 from vaufic_jax.controller import ControllerOptions
 from vaufic_jax.rollout import Scene
 from vaufic_jax.scenes import grid, surfaces
@@ -65,7 +66,7 @@ def make_scene(
 ) -> Scene:
     """A `Scene` (surface, start configuration, torque sensing: default noiseless observer);
     `model` must carry this surface's heights."""
-    q0 = jnp.asarray(start_configuration(model, surface, start), jnp.float32)
+    q0 = jnp.asarray(start_configuration(model, surface, start), default_float())
     obs = sensing.observer_params() if observer is None else observer
     return Scene(surface=surface, q0=q0, observer=obs)
 

@@ -2,6 +2,7 @@
 
 import jax.numpy as jnp
 
+from vaufic_jax._dtypes import default_float
 from vaufic_jax._pytree import pytree_dataclass
 
 
@@ -32,10 +33,11 @@ class WipingPolicy:
 
 
 def paper_policy() -> WipingPolicy:
-    """The paper's wiping policy (Sec. III-B)."""
+    """The paper's wiping policy (Sec. III-B), in the library's float dtype (`_dtypes`)."""
+    f = default_float()
     return WipingPolicy(
-        force_ee=jnp.array([0.0, 0.0, 15.0, 0.0, 0.0, 0.0], jnp.float32),
-        radius_m=jnp.asarray(0.04, jnp.float32),
-        omega_rad_s=jnp.asarray(2.0, jnp.float32),
-        drift_m_s=jnp.asarray(-0.005, jnp.float32),
+        force_ee=jnp.array([0.0, 0.0, 15.0, 0.0, 0.0, 0.0], f),
+        radius_m=jnp.asarray(0.04, f),
+        omega_rad_s=jnp.asarray(2.0, f),
+        drift_m_s=jnp.asarray(-0.005, f),
     )

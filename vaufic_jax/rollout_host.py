@@ -121,8 +121,8 @@ def rollout_host_vision(
                 n_s_0 = R_cam_at.pop(res.seq) @ np.asarray(res.output.n_s_c)
                 if res.output.valid > 0.5:
                     vis = carry.vis.replace(
-                        n_s_0=jnp.asarray(n_s_0, jnp.float32),
-                        l_s=jnp.asarray(res.output.l_s, jnp.float32),
+                        n_s_0=jnp.asarray(n_s_0, carry.vis.n_s_0.dtype),
+                        l_s=jnp.asarray(res.output.l_s, carry.vis.l_s.dtype),
                         ok=jnp.asarray(True),
                     )
                     carry = carry.replace(vis=vis)

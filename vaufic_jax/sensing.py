@@ -40,6 +40,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
+from vaufic_jax._dtypes import default_float
 from vaufic_jax._pytree import pytree_dataclass
 from vaufic_jax.errors import Error
 from vaufic_jax.robot import N_JOINTS, robot_ids
@@ -98,17 +99,18 @@ def observer_params(
             f"gain_per_s * dt must be <= 1 (no overshoot; 1 is dead-beat), got {gain * dt}"
         )
     bias = np.broadcast_to(bias, (N_JOINTS,))
-    f32 = jnp.float32
+    f = default_float()
     return ObserverParams(
-        gain_per_s=jnp.asarray(gain, f32),
-        noise_std_nm=jnp.asarray(noise, f32),
-        bias_nm=jnp.asarray(bias, f32),
+        gain_per_s=jnp.asarray(gain, f),
+        noise_std_nm=jnp.asarray(noise, f),
+        bias_nm=jnp.asarray(bias, f),
     )
 
 
 def observer_init(r0: jax.Array | None = None) -> ObserverState:
     """Observer state with residual r0 (7,) N m (default zero: start with no external torque)."""
-    r = jnp.zeros(N_JOINTS, jnp.float32) if r0 is None else jnp.asarray(r0, jnp.float32)
+    f = default_float()
+    r = jnp.zeros(N_JOINTS, f) if r0 is None else jnp.asarray(r0, f)
     if r.shape != (N_JOINTS,):
         raise SensingInputError(f"r0 must have shape (7,), got {r.shape}")
     return ObserverState(r=r)

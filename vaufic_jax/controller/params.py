@@ -9,6 +9,7 @@ from typing import Any
 import jax.numpy as jnp
 import numpy as np
 
+from vaufic_jax._dtypes import default_float
 from vaufic_jax._pytree import pytree_dataclass, static_field
 from vaufic_jax.controller.switches import Smoothing
 from vaufic_jax.errors import Error
@@ -86,15 +87,17 @@ def make_params(**overrides: Any) -> ControllerParams:
     """Table I parameters with `overrides`, validated; raises InvalidParameterError.
 
     Accepts scalars for the (6,) fields (broadcast) and rejects matrices: the paper's gains
-    are diagonal, given here by their diagonals.
+    are diagonal, given here by their diagonals. Arrays are in the library's float dtype
+    (float32; float64 where jax_enable_x64 is on: `vaufic_jax._dtypes`).
     """
     unknown = set(overrides) - set(TABLE_I)
     if unknown:
         raise InvalidParameterError(f"unknown controller parameters: {sorted(unknown)}")
     values = {**TABLE_I, **overrides}
+    dtype = default_float()  # validated in the dtype the law will run in
     arrays = {}
     for name, value in values.items():
-        a = np.asarray(value, dtype=np.float32)
+        a = np.asarray(value, dtype=dtype)
         if name in _VECTOR6:
             if a.ndim == 2:
                 if a.shape != (6, 6) or np.any(a != np.diag(np.diagonal(a))):
