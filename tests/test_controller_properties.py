@@ -756,6 +756,76 @@ def test_public_function_transforms(name, fn, gen):
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(g)), name
 
 
+# ============================================================================================
+# Inputs as a user passes them: Python scalars and numpy arrays, as well as JAX arrays
+# ============================================================================================
+def _as_user_inputs(args, vectors: str):
+    """0-d leaves as Python floats / bools; other leaves numpy arrays, float32 as generated or
+    float64 (numpy's default; the values are float32 values, so JAX's rounding is exact)."""
+
+    def conv(x):
+        a = np.asarray(x)
+        if a.ndim == 0:
+            return bool(a) if a.dtype == bool else float(a)
+        return a.astype(np.float64) if vectors == "float64" and a.dtype.kind == "f" else a
+
+    return jax.tree.map(conv, args)
+
+
+STEP_CASE = [
+    (
+        "controller.step",
+        lambda p, s, se, pol: ctl.step(p, s, se, pol, dt=1e-3),
+        lambda r: (_params_np(r), _ctl_state_np(r), _sensed_np(r), _policy_args(r)),
+    )
+]
+# Public functions covered elsewhere: make_params takes Python and numpy values by design
+# (test_make_params_accepts_table_i_and_diagonal_matrices).
+NOT_IN_INPUT_CASES = {"params.make_params"}
+INPUT_MODULES = {
+    "so3": so3,
+    "switches": switches,
+    "ufic": ufic,
+    "monitor": monitor,
+    "shaping": shaping,
+    "tanks": tanks,
+    "realign": realign,
+    "controller": ctl.vaufic,
+    "params": ctl.params,
+}
+
+
+def test_input_cases_cover_every_public_controller_function():
+    import inspect
+
+    public = {
+        f"{tag}.{name}"
+        for tag, mod in INPUT_MODULES.items()
+        for name, obj in inspect.getmembers(mod, inspect.isfunction)
+        if obj.__module__ == mod.__name__ and not name.startswith("_")
+    }
+    covered = {c[0].split("[")[0] for c in TRANSFORM_CASES + STEP_CASE} | NOT_IN_INPUT_CASES
+    assert public <= covered, sorted(public - covered)
+
+
+@pytest.mark.filterwarnings("error")  # e.g. "float64 requested ... truncated" is noise
+@pytest.mark.parametrize("vectors", ["float32", "float64"])
+@pytest.mark.parametrize(
+    "name,fn,gen", TRANSFORM_CASES + STEP_CASE, ids=[c[0] for c in TRANSFORM_CASES + STEP_CASE]
+)
+def test_public_functions_take_python_scalars_and_numpy(name, fn, gen, vectors):
+    """Each public function called eagerly with Python scalars and numpy arrays gives what it
+    gives for the same values as JAX arrays. Same float32 values and ops, so the results agree
+    to rounding (TRANSFORM_RTOL, as vmap vs loop); float64 numpy vectors may be combined in
+    numpy before JAX rounds them (a few float32 ulps, within the same tolerance)."""
+    args = gen(np.random.default_rng(zlib.crc32(name.encode())))
+    ref = fn(*jax.tree.map(jnp.asarray, args))
+    out = fn(*_as_user_inputs(args, vectors))
+    _assert_trees_close(out, ref, rtol=TRANSFORM_RTOL if name != "controller.step" else 1e-4)
+    for x in jax.tree.leaves(out):
+        assert np.asarray(x).dtype != np.float64, (name, "float64 leaked without x64")
+
+
 def test_step_jit_vmap_equals_loop(controller_fns):
     """`controller.step` batched over 4 random (params, state, sensed, policy): vmap == loop."""
     rng = np.random.default_rng(4)

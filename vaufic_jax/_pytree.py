@@ -1,11 +1,16 @@
-"""Frozen dataclasses registered as pytrees: arrays are leaves, `static` fields are not."""
+"""Frozen dataclasses registered as pytrees: arrays are leaves, `static` fields are not; and
+`array_args`, the input convention of the public pure functions."""
 
 import dataclasses
+import functools
+from collections.abc import Callable
 from typing import Any, TypeVar
 
 import jax
+import jax.numpy as jnp
 
 T = TypeVar("T")
+F = TypeVar("F", bound=Callable[..., Any])
 
 
 def static_field(**kwargs: Any) -> Any:
@@ -26,3 +31,22 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
 
     cls.replace = replace
     return cls
+
+
+def _to_jax(x: Any) -> Any:
+    return x if isinstance(x, jax.Array) else jnp.asarray(x)
+
+
+def array_args(fn: F) -> F:
+    """Decorator of the public pure functions: every array leaf of the arguments (Python
+    scalars, numpy arrays, lists of numbers; inside pytrees too) becomes a JAX array before
+    `fn` runs, so a call with Python floats or numpy arrays computes what the call with JAX
+    arrays computes, in the library's dtype (numpy float64 -> float32 unless x64 is on).
+    JAX arrays and tracers pass unchanged; static pytree fields (options) are not leaves."""
+
+    @functools.wraps(fn)
+    def wrapped(*args: Any, **kwargs: Any) -> Any:
+        args, kwargs = jax.tree.map(_to_jax, (args, kwargs))
+        return fn(*args, **kwargs)
+
+    return wrapped  # type: ignore[return-value]

@@ -3,7 +3,7 @@
 import jax.numpy as jnp
 
 from vaufic_jax._dtypes import default_float
-from vaufic_jax._pytree import pytree_dataclass
+from vaufic_jax._pytree import array_args, pytree_dataclass
 
 
 @pytree_dataclass
@@ -19,6 +19,7 @@ class WipingPolicy:
     omega_rad_s: jnp.ndarray  # ()
     drift_m_s: jnp.ndarray  # () along ee y
 
+    @array_args
     def motion_ee(self, t_s: jnp.ndarray) -> jnp.ndarray:
         """x_d^ee(t) (6,): translation [m] and rotation vector [rad] (zero here)."""
         wt = self.omega_rad_s * t_s
@@ -27,6 +28,7 @@ class WipingPolicy:
         z = jnp.zeros_like(x)
         return jnp.stack([x, y, z, z, z, z])
 
+    @array_args
     def force_ee_at(self, t_s: jnp.ndarray) -> jnp.ndarray:
         """f_d^ee(t) (6,) [N, N m]: constant for the wiping policy."""
         return self.force_ee + 0.0 * t_s

@@ -6,9 +6,12 @@ at the identity and at a half turn, where ``acos((tr R - 1) / 2)`` is not.
 
 import jax.numpy as jnp
 
+from vaufic_jax._pytree import array_args
+
 _SMALL = 1e-6  # rad: below this angle, series expansions replace sin(t)/t and friends
 
 
+@array_args
 def hat(w: jnp.ndarray) -> jnp.ndarray:
     """Skew-symmetric matrix (3, 3) with hat(w) @ v == cross(w, v)."""
     x, y, z = w[0], w[1], w[2]
@@ -16,6 +19,7 @@ def hat(w: jnp.ndarray) -> jnp.ndarray:
     return jnp.array([[o, -z, y], [z, o, -x], [-y, x, o]])
 
 
+@array_args
 def exp(w: jnp.ndarray) -> jnp.ndarray:
     """Rotation matrix (3, 3) of the rotation vector w (3,) [rad] (Rodrigues)."""
     t2 = jnp.dot(w, w)
@@ -28,6 +32,7 @@ def exp(w: jnp.ndarray) -> jnp.ndarray:
     return jnp.eye(3, dtype=w.dtype) + a * K + b * (K @ K)
 
 
+@array_args
 def to_quaternion(R: jnp.ndarray) -> jnp.ndarray:
     """Unit quaternion (4,) [w, x, y, z] with w >= 0 of the rotation matrix R (3, 3)."""
     tr = jnp.trace(R)
@@ -53,6 +58,7 @@ def to_quaternion(R: jnp.ndarray) -> jnp.ndarray:
     return jnp.where(q[0] < 0, -q, q)
 
 
+@array_args
 def log(R: jnp.ndarray) -> jnp.ndarray:
     """Rotation vector (3,) [rad], angle in [0, pi], of the rotation matrix R (3, 3)."""
     q = to_quaternion(R)
@@ -65,11 +71,13 @@ def log(R: jnp.ndarray) -> jnp.ndarray:
     return scale * v
 
 
+@array_args
 def power(R: jnp.ndarray, zeta: jnp.ndarray) -> jnp.ndarray:
     """R^zeta = exp(zeta log R): the geodesic fraction zeta in [0, 1] of the rotation R."""
     return exp(zeta * log(R))
 
 
+@array_args
 def angle_between(a: jnp.ndarray, b: jnp.ndarray) -> jnp.ndarray:
     """Angle [rad] in [0, pi] between vectors a (3,) and b (3,), via atan2 (grad-safe)."""
     c = jnp.cross(a, b)

@@ -1,4 +1,8 @@
-"""VA-UFIC controller (paper Sec. II) as pure functions over explicit state."""
+"""VA-UFIC controller (paper Sec. II) as pure functions over explicit state.
+
+Every public function of the controller modules (and of `vaufic_jax.so3`) takes Python
+scalars, numpy arrays or JAX arrays (`vaufic_jax._pytree.array_args`).
+"""
 
 from vaufic_jax.controller.params import (
     TABLE_I,

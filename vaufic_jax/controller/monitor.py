@@ -2,7 +2,10 @@
 
 import jax.numpy as jnp
 
+from vaufic_jax._pytree import array_args
 
+
+@array_args
 def alignment_metric(
     f_ext_ee: jnp.ndarray,
     x_err_ee: jnp.ndarray,

@@ -9,7 +9,7 @@ and the force-motion policy is re-expressed in the new frame.
 import jax.numpy as jnp
 
 from vaufic_jax import so3
-from vaufic_jax._pytree import pytree_dataclass
+from vaufic_jax._pytree import array_args, pytree_dataclass
 from vaufic_jax.controller import switches
 from vaufic_jax.controller.switches import Smoothing
 
@@ -26,6 +26,7 @@ class RealignState:
     offset_0: jnp.ndarray
 
 
+@array_args
 def desired_rotation_from_normal(R_0_ee: jnp.ndarray, n_s_0: jnp.ndarray) -> jnp.ndarray:
     """R^0_ee,d (3, 3) from the surface normal n_s^0 (3,) pointing into the surface.
 
@@ -46,11 +47,13 @@ def desired_rotation_from_normal(R_0_ee: jnp.ndarray, n_s_0: jnp.ndarray) -> jnp
     return jnp.stack([rx, ry, n], axis=1)
 
 
+@array_args
 def lowpass_rotation(R_init: jnp.ndarray, R_target: jnp.ndarray, zeta: jnp.ndarray) -> jnp.ndarray:
     """R_input = (R_target R_init^T)^zeta R_init (eq. lowpassfilter); zeta in [0, 1]."""
     return so3.power(R_target @ R_init.T, zeta) @ R_init
 
 
+@array_args
 def init(p_0_ee: jnp.ndarray, R_0_ee: jnp.ndarray, x_d_t_ee_0: jnp.ndarray, T_s, t0_s=0.0):
     """Start with no rotation running (zeta = 1) and the policy anchored at the pose."""
     return RealignState(
@@ -61,11 +64,13 @@ def init(p_0_ee: jnp.ndarray, R_0_ee: jnp.ndarray, x_d_t_ee_0: jnp.ndarray, T_s,
     )
 
 
+@array_args
 def zeta(state: RealignState, t_s, T_s) -> jnp.ndarray:
     """Progress zeta = (t - t_start) / T of the running rotation (eq. zeta), in [0, 1]."""
     return jnp.clip((t_s - state.t_start_s) / T_s, 0.0, 1.0)
 
 
+@array_args
 def update(
     state: RealignState,
     *,

@@ -2,10 +2,12 @@
 
 import jax.numpy as jnp
 
+from vaufic_jax._pytree import array_args
 from vaufic_jax.controller import switches
 from vaufic_jax.controller.switches import Smoothing
 
 
+@array_args
 def rho_align_step(
     rho_align: jnp.ndarray, h: jnp.ndarray, rho_min: jnp.ndarray, dt: float, sm: Smoothing
 ) -> jnp.ndarray:
@@ -29,6 +31,7 @@ def rho_align_step(
     return jnp.clip(rho_next, 0.0, 1.0)
 
 
+@array_args
 def rho_frc(
     f_d_ee: jnp.ndarray, x_err_ee: jnp.ndarray, delta_c: jnp.ndarray, sm: Smoothing
 ) -> jnp.ndarray:

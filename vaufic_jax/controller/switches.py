@@ -11,7 +11,7 @@ their physical scale, so one dimensionless temperature serves every switch.
 import jax
 import jax.numpy as jnp
 
-from vaufic_jax._pytree import pytree_dataclass, static_field
+from vaufic_jax._pytree import array_args, pytree_dataclass, static_field
 
 
 @pytree_dataclass
@@ -29,6 +29,7 @@ class Smoothing:
 EXACT = Smoothing()
 
 
+@array_args
 def heaviside(x: jnp.ndarray, sm: Smoothing) -> jnp.ndarray:
     """1 where x > 0, else 0; smooth: logistic of width `temperature`."""
     if sm.enabled:
@@ -36,6 +37,7 @@ def heaviside(x: jnp.ndarray, sm: Smoothing) -> jnp.ndarray:
     return (x > 0).astype(jnp.result_type(x, jnp.float32))
 
 
+@array_args
 def softplus(x: jnp.ndarray, sm: Smoothing) -> jnp.ndarray:
     """max(x, 0); smooth: `temperature * log(1 + exp(x / temperature))`."""
     if sm.enabled:
@@ -43,6 +45,7 @@ def softplus(x: jnp.ndarray, sm: Smoothing) -> jnp.ndarray:
     return jnp.maximum(x, 0.0)
 
 
+@array_args
 def clip(x: jnp.ndarray, lo: jnp.ndarray, hi: jnp.ndarray, sm: Smoothing) -> jnp.ndarray:
     """Saturation of x to [lo, hi]; smooth: difference of two softplus ramps, then a hard
     clip (a no-op up to O(temperature * exp(-1 / temperature))) so the bounds hold exactly."""
@@ -51,11 +54,13 @@ def clip(x: jnp.ndarray, lo: jnp.ndarray, hi: jnp.ndarray, sm: Smoothing) -> jnp
     return jnp.clip(x, lo, hi)
 
 
+@array_args
 def minimum(a: jnp.ndarray, b: jnp.ndarray, sm: Smoothing) -> jnp.ndarray:
     """min(a, b); smooth: a - softplus(a - b)."""
     return a - softplus(a - b, sm)
 
 
+@array_args
 def cosine_ramp(u: jnp.ndarray) -> jnp.ndarray:
     """C1 ramp: 0 for u <= 0, (1 - cos(pi u)) / 2 on (0, 1), 1 for u >= 1.
 

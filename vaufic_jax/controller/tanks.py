@@ -23,7 +23,7 @@ power goes to the impedance tank as far as beta_i admits and the remainder
 
 import jax.numpy as jnp
 
-from vaufic_jax._pytree import pytree_dataclass
+from vaufic_jax._pytree import array_args, pytree_dataclass
 from vaufic_jax.controller import switches
 from vaufic_jax.controller.switches import Smoothing
 
@@ -42,6 +42,7 @@ class TankStep:
     credit_w: jnp.ndarray  # () dissipated power credited to the tank [W]
 
 
+@array_args
 def valves(S_j, S_min_j, S_max_j, band_j) -> tuple[jnp.ndarray, jnp.ndarray]:
     """(sigma(S), kappa(S)) in [0, 1]: open above the lower and below the upper limit."""
     sigma = switches.cosine_ramp((S_j - S_min_j) / band_j)
@@ -61,6 +62,7 @@ def _budget(sigma, draw_w, S_j, S_min_j, dt, sm: Smoothing):
     return sigma * jnp.clip(switches.minimum(1.0, ratio, sm), 0.0, 1.0)
 
 
+@array_args
 def impedance_tank(
     S_j, P_var_w, P_damp_w, S_min_j, S_max_j, band_j, dt: float, sm: Smoothing
 ) -> TankStep:
@@ -78,6 +80,7 @@ def impedance_tank(
     return TankStep(S_next, sigma, beta, injected, credit)
 
 
+@array_args
 def force_tank(
     S_j, P_f_w, P_damp_w, S_min_j, S_max_j, band_j, dt: float, sm: Smoothing
 ) -> tuple[TankStep, jnp.ndarray, jnp.ndarray]:

@@ -9,8 +9,10 @@ in the ee frame and rotating once is the same law with fewer products.
 import jax.numpy as jnp
 
 from vaufic_jax import so3
+from vaufic_jax._pytree import array_args
 
 
+@array_args
 def pose_error_ee(
     p_0_ee: jnp.ndarray, R_0_ee: jnp.ndarray, p_0_d: jnp.ndarray, R_0_d: jnp.ndarray
 ) -> jnp.ndarray:
@@ -26,6 +28,7 @@ def pose_error_ee(
     return jnp.concatenate([p_err_ee, r_err_ee])
 
 
+@array_args
 def damping_ee(
     K_max_ee: jnp.ndarray, damping_ratio: jnp.ndarray, Lambda_ee: jnp.ndarray
 ) -> jnp.ndarray:
@@ -42,6 +45,7 @@ def damping_ee(
     return 2.0 * damping_ratio * jnp.where(pos, jnp.sqrt(jnp.where(pos, kl, 1.0)), 0.0)
 
 
+@array_args
 def force_pi(
     f_d_ee: jnp.ndarray,
     f_ext_ee: jnp.ndarray,
@@ -67,6 +71,7 @@ def force_pi(
     return f_f_ee, f_err_ee
 
 
+@array_args
 def integrate_force_error(
     integral_ee: jnp.ndarray, f_err_ee: jnp.ndarray, rho_frc: jnp.ndarray, limit_ns, dt: float
 ) -> jnp.ndarray:

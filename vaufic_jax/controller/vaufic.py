@@ -15,7 +15,7 @@ stiffness K_C,t = rho_align R K_max,t R^T; the rotational stiffness K_max,r stay
 import jax.numpy as jnp
 
 from vaufic_jax import so3
-from vaufic_jax._pytree import pytree_dataclass
+from vaufic_jax._pytree import array_args, pytree_dataclass
 from vaufic_jax.controller import monitor, realign, shaping, tanks, ufic
 from vaufic_jax.controller.params import ControllerOptions, ControllerParams
 from vaufic_jax.policy import WipingPolicy
@@ -83,6 +83,7 @@ def _blk(R: jnp.ndarray, w: jnp.ndarray) -> jnp.ndarray:
     return jnp.concatenate([R @ w[:3], R @ w[3:]])
 
 
+@array_args
 def init(
     params: ControllerParams, p_0_ee: jnp.ndarray, R_0_ee: jnp.ndarray, policy: WipingPolicy
 ) -> ControllerState:
@@ -99,6 +100,7 @@ def init(
     )
 
 
+@array_args
 def step(
     params: ControllerParams,
     state: ControllerState,
