@@ -1,4 +1,4 @@
-"""The XLA CPU flag that batching depends on (shared/notes/mjx_facts.md)."""
+"""The XLA CPU flag that batching depends on (docs/mjx_facts.md, facts 1-2)."""
 
 import os
 import subprocess

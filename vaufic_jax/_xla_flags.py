@@ -1,4 +1,4 @@
-"""The XLA CPU flag that makes `jax.vmap` over `mjx.step` fast (shared/notes/mjx_facts.md).
+"""The XLA CPU flag that makes `jax.vmap` over `mjx.step` fast (docs/mjx_facts.md, fact 1).
 
 With XLA:CPU's fusion emitters on (the default since jax 0.7), the gather fusions in
 `mjx.smooth.kinematics` collapse batched CPU throughput by about 1000x. Turning them off

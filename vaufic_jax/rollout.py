@@ -6,7 +6,7 @@ is written for one environment; `jax.vmap` over (params, scene, key) batches it 
 replaces the model's `hfield_data`, the MuJoCo Playground `(model, in_axes)` pattern done
 inside the function). It is a `lax.scan`, so it jits, vmaps and differentiates.
 
-One step (paper_reading.md's data-flow sketch):
+One step:
     fwd_position, fwd_velocity          kinematics, M, collisions, qfrc_bias at q_k, qd_k
     sense                               p, R, J, Lambda; f_ext from the momentum observer
     vision (every `vision_period_steps`) capture a depth frame, release it `latency` later

@@ -14,7 +14,7 @@ What is differentiated, and how (every choice named):
   `force_axes_ee`) get an exactly zero gradient and stay at Table I.
 - Law: the smooth surrogate (`Smoothing(enabled=True, temperature)`) during training; the
   exact law for every evaluation. Physics: `solver_iterations=1` during training (reverse
-  mode cannot go through MJX's solver `while_loop` otherwise: mjx_facts.md); the scene's
+  mode cannot go through MJX's solver `while_loop` otherwise: docs/mjx_facts.md); the scene's
   normal iterations for evaluation.
 - Horizon: 12 s of simulated time per training rollout by default (a flag), 20 s for
   evaluation. With Table I's rho_align(0) = 0 and rho_min = 0.001, rho_align rises
@@ -355,7 +355,7 @@ def train_config(
 
 
 def train_model() -> Any:
-    """MJX model for reverse mode: one solver iteration (mjx_facts.md)."""
+    """MJX model for reverse mode: one solver iteration (docs/mjx_facts.md, fact 7)."""
     return rollout.put_model(robot.load_model(solver_iterations=1))
 
 

@@ -47,7 +47,7 @@
   Collisions: link capsules (class "collision", group 3) are kept for reference and
   visualisation only (contype = conaffinity = 0). The only collisions are the explicit
   <pair>s between the tool pad spheres and the surface, in wiping_scene.xml: MJX then builds
-  only those contacts (shared/notes/mjx_facts.md).
+  only those contacts (docs/mjx_facts.md, fact 8).
 -->
 <mujoco model="panda">
   <compiler angle="radian" autolimits="true"/>

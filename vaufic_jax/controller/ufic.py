@@ -58,9 +58,10 @@ def force_pi(
 
     f_f^ee = f_d + K_p f~ + K_i int f~ dt, with f~ = axes * (f_d - f_ext).
 
-    Sign (paper_reading point 1): f_ext is the wrench the robot exerts ON the surface, so the
-    goal is f_ext -> f_d. The paper writes f~ = f_ext - f_d, which in rigid contact gives
-    positive feedback (the integral diverges); we use f~ = f_d - f_ext, which converges.
+    Sign (docs/paper_readings.md, reading 1): f_ext is the wrench the robot exerts ON the
+    surface, so the goal is f_ext -> f_d. The paper writes f~ = f_ext - f_d, which in rigid
+    contact gives positive feedback (the integral diverges); we use f~ = f_d - f_ext, which
+    converges.
     Axes: Table I gives K_p = 0.6 I, K_i = 0.3 I on all six axes; with zero desired lateral
     force, PI on the lateral axes would fight the friction that motion tracking must
     overcome and wind up. `axes_ee` selects the axes where force is controlled (default:

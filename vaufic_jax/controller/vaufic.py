@@ -3,13 +3,14 @@
     init(params, p_0_ee, R_0_ee, policy) -> ControllerState
     step(params, state, sensed, policy, dt=..., options=...) -> (tau (7,), state, ControlInfo)
 
-Final law (end of Sec. II-C, with the readings of paper_reading.md):
+Final law (end of Sec. II-C, with the readings of docs/paper_readings.md):
     f^ee = -K_const x~ - D xdot - sigma_i rho_align K_max,t x~
            + rho_frc (lambda + sigma_f (1 - lambda)) f_f^ee
     tau  = J^T blkdiag(R, R) f^ee + qfrc_bias        (gravity and Coriolis compensation)
-Which stiffness varies (paper_reading point 2): eq. (stiffness) shapes the translational
-stiffness K_C,t = rho_align R K_max,t R^T; the rotational stiffness K_max,r stays constant
-(K_const = diag(0, 0, 0, K_max,r)), so the robot can re-orient while rho_align = 0.
+Which stiffness varies (docs/paper_readings.md, reading 2): eq. (stiffness) shapes the
+translational stiffness K_C,t = rho_align R K_max,t R^T; the rotational stiffness K_max,r
+stays constant (K_const = diag(0, 0, 0, K_max,r)), so the robot can re-orient while
+rho_align = 0.
 """
 
 import jax.numpy as jnp
@@ -117,9 +118,9 @@ def step(
     t = s.t_s
     rho = state.rho_align if options.adaptive_stiffness else jnp.ones_like(state.rho_align)
 
-    # Vision cue (paper_reading point 10): the held normal, measured in the camera frame at
-    # capture time and kept in the base frame; theta is its angle to the ee z axis now
-    # (eq. visual_error with the latency accounted for). No normal yet: theta = l_s = 0.
+    # Vision cue (docs/paper_readings.md, reading 10): the held normal, measured in the camera
+    # frame at capture time and kept in the base frame; theta is its angle to the ee z axis
+    # now (eq. visual_error with the latency accounted for). No normal yet: theta = l_s = 0.
     use_v = options.use_vision
     normal_ok = jnp.asarray(s.vision_ok, bool) & use_v
     theta = jnp.where(normal_ok, so3.angle_between(s.n_s_0, R[:, 2]), 0.0)
