@@ -17,7 +17,11 @@ from vaufic_jax.policy import paper_policy
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 DURATION_S = 0.5
-SPLIT_TOL = 1e-5  # float32: the same ops as mjx.step, fused differently by XLA (seen: 1.1e-6)
+# Split step vs mjx.step: the same ops in two XLA programs, fused differently, so their
+# rounding differs by FMA contraction and order (CPU-dependent). In float32 they were seen
+# 1.1e-6 apart (qvel <= 0.35 rad/s), i.e. a step amplifies ulp-level differences by <= ~20;
+# checked in float64, where that amplification gives ~20 * 0.35 * 2.2e-16 ~ 2e-15.
+SPLIT_TOL = 1e-10  # float64, rad and rad/s
 
 
 @pytest.fixture(scope="module")
@@ -43,24 +47,27 @@ def setup():
 def test_split_step_equals_mjx_step(setup):
     """fwd_position, fwd_velocity, (controller), fwd_actuation, fwd_acceleration, solve,
     euler is mjx.step's work: same next state for the same ctrl, here in contact."""
-    m = setup["m"]
-    d = mjx.make_data(m)
-    q = jnp.asarray(setup["traj"].q[0, -1])
-    d = d.replace(qpos=d.qpos.at[:7].set(q), ctrl=jnp.linspace(-2.0, 2.0, 7))
-    ref = jax.jit(mjx.step)(m, d)
+    with jax.enable_x64(True):
+        m = rollout.put_model(setup["cm"])
+        d = mjx.make_data(m)
+        q = jnp.asarray(setup["traj"].q[0, -1], d.qpos.dtype)
+        d = d.replace(qpos=d.qpos.at[:7].set(q), ctrl=jnp.linspace(-2.0, 2.0, 7, dtype=q.dtype))
+        ref = jax.jit(mjx.step)(m, d)
 
-    @jax.jit
-    def split(d):
-        d = mjx.fwd_position(m, d)
-        d = mjx.fwd_velocity(m, d)
-        d = mjx.fwd_actuation(m, d)
-        d = mjx.fwd_acceleration(m, d)
-        d = mjx.solve(m, d)
-        return mjx.euler(m, d)
+        @jax.jit
+        def split(d):
+            d = mjx.fwd_position(m, d)
+            d = mjx.fwd_velocity(m, d)
+            d = mjx.fwd_actuation(m, d)
+            d = mjx.fwd_acceleration(m, d)
+            d = mjx.solve(m, d)
+            return mjx.euler(m, d)
 
-    out = split(d)
-    np.testing.assert_allclose(out.qpos, ref.qpos, atol=SPLIT_TOL)
-    np.testing.assert_allclose(out.qvel, ref.qvel, atol=SPLIT_TOL)
+        out = split(d)
+        assert out.qvel.dtype == jnp.float64
+        assert int(jnp.sum(ref._impl.contact.dist < 0)) > 0  # in contact
+    np.testing.assert_allclose(out.qpos, ref.qpos, rtol=0, atol=SPLIT_TOL)
+    np.testing.assert_allclose(out.qvel, ref.qvel, rtol=0, atol=SPLIT_TOL)
 
 
 def test_healthy_env_runs_and_makes_contact(setup):
@@ -101,21 +108,27 @@ def test_truncated_backprop_cuts_the_gradient_only_between_windows(setup):
     is the full one, that of the second window loses what flows in through its start."""
     cfg = rollout.LoopConfig(duration_s=0.06, vision="oracle", record_every=10)
     cut = cfg.replace(truncate_steps=30)
-    m = rollout.put_model(robot.load_model(solver_iterations=1))  # reverse mode: 1 iteration
+    # Float64: the full and the truncated loop are two XLA programs whose float32 rounding
+    # differs by CPU-dependent ulps; in float64 those are ~1e-16, and 60 free-flight steps
+    # (no contact before ~0.1 s) do not amplify them much (float32: seen 1 ulp apart): 1e-10.
+    with jax.enable_x64(True):
+        m = rollout.put_model(robot.load_model(solver_iterations=1))  # reverse mode: 1 iteration
+        scene = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), setup["scene"])
 
-    def window_losses(log_k, config):
-        p = controller.make_params()
-        p = p.replace(K_max_ee=p.K_max_ee.at[:3].set(jnp.exp(log_k)))
-        tr = rollout.rollout(
-            p, setup["scene"], paper_policy(), jax.random.PRNGKey(0), model=m, config=config
-        )
-        e = jnp.sum((tr.p_0_ee - tr.p_0_d) ** 2, axis=-1) + jnp.sum(tr.tau_nm**2, axis=-1)
-        return jnp.stack([e[:3].sum(), e[3:].sum()]), e
+        def window_losses(log_k, config):
+            p = controller.make_params()
+            p = p.replace(K_max_ee=p.K_max_ee.at[:3].set(jnp.exp(log_k)))
+            tr = rollout.rollout(
+                p, scene, paper_policy(), jax.random.PRNGKey(0), model=m, config=config
+            )
+            e = jnp.sum((tr.p_0_ee - tr.p_0_d) ** 2, axis=-1) + jnp.sum(tr.tau_nm**2, axis=-1)
+            return jnp.stack([e[:3].sum(), e[3:].sum()]), e
 
-    f = jax.jit(jax.jacrev(window_losses, has_aux=True), static_argnums=1)
-    (g_full, e_full), (g_cut, e_cut) = (f(jnp.log(500.0), c) for c in (cfg, cut))
-    np.testing.assert_allclose(e_cut, e_full, rtol=1e-6)  # two XLA programs: 1 ulp apart
-    np.testing.assert_allclose(g_cut[0], g_full[0], rtol=1e-6)
+        f = jax.jit(jax.jacrev(window_losses, has_aux=True), static_argnums=1)
+        (g_full, e_full), (g_cut, e_cut) = (f(jnp.log(500.0), c) for c in (cfg, cut))
+        assert e_full.dtype == jnp.float64
+    np.testing.assert_allclose(e_cut, e_full, rtol=1e-10)
+    np.testing.assert_allclose(g_cut[0], g_full[0], rtol=1e-10)
     assert np.isfinite(g_cut[1]) and abs(g_cut[1] - g_full[1]) > 1e-3 * abs(g_full[1])
     with pytest.raises(rollout.LoopConfigError, match="truncate_steps"):
         cfg.replace(truncate_steps=15).validate()

@@ -24,13 +24,22 @@ DY_M = grid.SIZE_Y_M / (grid.NROW - 1)
 # M (DX^2 + DY^2) / 8 with M the largest |second directional derivative| (Hessian spectral norm)
 # over the cell. M is sampled on a 9 x 9 lattice in the cell, hence the safety factor.
 INTERP_SAFETY = 1.5
-RAY_ABS_TOL_M = 2e-6  # float32 hfield data (0.06 * 6e-8) and float32 analytic heights
+# float32 bounds below are rounding analyses, valid on any IEEE CPU (vector width, FMA and
+# summation order change which float32 value comes out, not these bounds):
+# - heights: a term A f(2 pi x / lambda + phase) rounds its argument (|arg| <= ~20 rad,
+#   ulp 2e-6) and its value; over the <= 8 terms of h (<= 0.06 m) that is
+#   8 * (0.06 * 2e-6 + 2 * 0.06 * 6e-8) ~ 1e-6 m; the hfield stores h / 0.06 in float32
+#   (0.06 * 6e-8 = 4e-9 m) and mj_ray interpolates in float64.
+RAY_ABS_TOL_M = 2e-6
 NODE_TOL_M = 2e-6  # ray at a grid node vs the analytic height there
-FD_STEP_GRAD_M = 1e-6  # central differences of h in float64
+FD_STEP_GRAD_M = 1e-6  # central differences of h in float64 (rounding 1e-16 * 0.06 / 1e-6)
 FD_STEP_HESS_M = 1e-5
+# - gradients: the same roundings times d/dx of each term, <= 4 m/m (the step's tanh edge,
+#   H / 2 w) over an argument rounding of ulp(20 rad) / |d arg / dx| ... : ~10 roundings of
+#   <= 4 m/m at eps32 plus 2e-6 rad of argument: 10 * 4 * 6e-8 + 4 * 2e-6 ~ 1e-5 m/m.
 GRAD_TOL = 2e-5  # float32 autodiff vs float64 finite differences, m/m
-NORMAL_TOL = 1e-5
-UNIT_TOL = 1e-6
+NORMAL_TOL = 1e-5  # n = [-g, 1] / |.|: the gradient's error, no larger (|dn/dg| <= 1)
+UNIT_TOL = 1e-6  # |n| - 1: ~4 roundings of a unit vector (4 * 1.2e-7)
 CURV_RTOL = 2e-3  # relative to max(1, |k|) of the point
 SAMPLER_SLACK = 0.02  # limits are checked on a ~4 mm grid; off-grid values may exceed by this
 
@@ -333,18 +342,34 @@ def test_sampler_obeys_limits(sampled, fns):
             assert 0.002 <= f["step_width_m"] <= 0.003
 
 
+# vmap over surfaces vs one call each: two XLA programs, whose float32 transcendentals and
+# FMA contractions may round differently on different CPUs by a few ulps of each term, more
+# than the ulps of the result a float32 comparison could allow. The batching logic is
+# checked in float64: ~10 roundings of h (<= 0.06 m), n (unit), k (<= 25 1/m, second
+# derivatives of the terms) at eps64 = 2.2e-16 give these bounds with a 10x margin.
+VMAP_HEIGHT_ATOL_M = 1e-13
+VMAP_NORMAL_ATOL = 1e-13
+VMAP_CURVATURE_ATOL_1PM = 1e-10
+VMAP_DATA_ATOL = 1e-12  # hfield data, h / 0.06
+
+
 def test_vmap_over_batch_equals_per_surface_calls(sampled):
-    _, batch, _ = sampled
+    _, batch32, _ = sampled
     x, y = 0.031, -0.047
-    hb = jax.jit(jax.vmap(sc.height, in_axes=(0, None, None)))(batch, x, y)
-    nb = jax.jit(jax.vmap(sc.normal, in_axes=(0, None, None)))(batch, x, y)
-    cb = jax.jit(jax.vmap(sc.curvature, in_axes=(0, None, None)))(batch, x, y)
-    db = jax.jit(jax.vmap(sc.hfield_data))(batch)
-    for i, s in enumerate(sc.unstack(batch)[:12]):  # 8 of the 11 kinds
-        np.testing.assert_allclose(hb[i], sc.height(s, x, y), rtol=1e-6, atol=1e-9)
-        np.testing.assert_allclose(nb[i], sc.normal(s, x, y), rtol=1e-6, atol=1e-7)
-        np.testing.assert_allclose(cb.k_min[i], sc.curvature(s, x, y).k_min, rtol=1e-5, atol=1e-5)
-        np.testing.assert_allclose(db[i], sc.hfield_data(s), atol=1e-6)
+    with jax.enable_x64(True):
+        batch = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), batch32)
+        hb = jax.jit(jax.vmap(sc.height, in_axes=(0, None, None)))(batch, x, y)
+        nb = jax.jit(jax.vmap(sc.normal, in_axes=(0, None, None)))(batch, x, y)
+        cb = jax.jit(jax.vmap(sc.curvature, in_axes=(0, None, None)))(batch, x, y)
+        db = jax.jit(jax.vmap(sc.hfield_data))(batch)  # h / 0.06 on the (float32) grid
+        assert hb.dtype == nb.dtype == cb.k_min.dtype == db.dtype == jnp.float64
+        for i, s in enumerate(sc.unstack(batch)[:12]):  # 8 of the 11 kinds
+            np.testing.assert_allclose(hb[i], sc.height(s, x, y), rtol=0, atol=VMAP_HEIGHT_ATOL_M)
+            np.testing.assert_allclose(nb[i], sc.normal(s, x, y), rtol=0, atol=VMAP_NORMAL_ATOL)
+            np.testing.assert_allclose(
+                cb.k_min[i], sc.curvature(s, x, y).k_min, rtol=0, atol=VMAP_CURVATURE_ATOL_1PM
+            )
+            np.testing.assert_allclose(db[i], sc.hfield_data(s), rtol=0, atol=VMAP_DATA_ATOL)
 
 
 def test_batched_hfield_feeds_mjx_model(sampled, hfield_model):
@@ -362,6 +387,8 @@ def test_batched_hfield_feeds_mjx_model(sampled, hfield_model):
         lambda model: model.hfield_data.max() * model.hfield_size[0, 2], in_axes=(in_axes,)
     )
     want = [float(sc.hfield_data(s).max()) * grid.ELEVATION_M for s in sc.unstack(batch)]
+    # Same float32 ops batched and single; an FMA contraction may move a term's argument by
+    # ulp(|arg| <= 5 rad) = 5e-7 rad, i.e. <= 5e-7 relative on the data: inside 1e-5.
     np.testing.assert_allclose(top(mb), want, rtol=1e-5)
 
 

@@ -27,18 +27,30 @@ from vaufic_jax.vision.types import VisionConfigError, VisionOutput
 
 SEED = 20240605
 RES = "128x96"
-# JAX vs MuJoCo depth: float32 hits agree to ~1e-7 m; a ray grazing the corner of the footprint
-# edge between two march steps (~2-3 mm apart) can miss it, so a small fraction may differ.
+# Tolerances. float32 ones are bounds of the rounding analysis (they hold on any IEEE CPU,
+# whatever its vector width, FMA contraction or reduction order); comparisons of two float32
+# programs whose rounding differs by design (vmap vs loop, finite differences) run in float64.
+# JAX (float32) vs MuJoCo C (float64) depth: a hit is ~10 float32 roundings of <= 0.3 m at an
+# incidence factor 1 / cos <= 2 (the poses tilt <= 30 deg): 10 * 2 * 0.3 * 6e-8 = 4e-7 m, so
+# the median stays below DEPTH_MEDIAN_TOL_M; a ray grazing the corner of the footprint edge
+# between two march steps (~2-3 mm apart) can miss it, a discrete difference on a few pixels.
 DEPTH_TOL_M = 1e-4
 DEPTH_MEDIAN_TOL_M = 1e-6
 DEPTH_MISMATCH_FRAC = 0.01  # pixels beyond DEPTH_TOL_M or with different validity
+# Angles and l_s against analytic normals: the pipelines' accuracy (noise, segmentation,
+# curvature under the patch), orders of magnitude above float32 rounding (~1e-4 deg).
 PLANE_NORMAL_TOL_DEG = 1.0  # tilted plane, no noise (brief: ~1-2 deg)
 PLANE_LS_TOL = 1e-4
 CURVED_NORMAL_TOL_DEG = 2.0  # curved surfaces, D435 noise, vs the analytic normal at the centre
 PIPELINES_AGREE_DEG = 1.0
 STEP_NORMAL_TOL_DEG = 3.0  # beside an edge: the ramp's foot survives the segmentation
 NOISE_STD_RTOL = 0.1  # sample std of 10^4 draws vs the formula
-GRAD_RTOL = 0.05  # float32 autodiff vs central finite differences (float32 pipeline)
+# Autodiff vs central differences of the pipeline, in float64. In float32, theta (~0.1 rad)
+# carries up to N eps32 theta ~ 2e-5 rad of rounding (N = 3072 pixels summed), a CPU-dependent
+# amount that the differences divide by 2 h = 4e-3: up to 5e-3, more than GRAD_ATOL. In
+# float64 that is ~1e-14; what remains is the differences' truncation error over the C1 patch
+# edge and the depth refinement, O(h^2), which these bound.
+GRAD_RTOL = 0.05
 GRAD_ATOL = 2e-3
 
 
@@ -130,6 +142,7 @@ def test_backprojection_matches_open3d(intr):
     depth = rng.uniform(0.2, 0.5, intr.shape).astype(np.float32)
     P = np.asarray(cam.backproject(depth, intr, np)).reshape(-1, 3)
     P_o3d = np.asarray(po.depth_to_cloud(depth, intr).points)
+    # numpy float32: 3 exactly rounded operations of values <= 0.5 m, <= 2e-7 m off
     np.testing.assert_allclose(P_o3d, P, atol=1e-6)
     uv = cam.project(P, intr, np)
     vv, uu = np.meshgrid(np.arange(intr.height), np.arange(intr.width), indexing="ij")
@@ -287,6 +300,8 @@ def _check_contract(out: VisionOutput) -> None:
     for v in vars(out).values():
         assert np.all(np.isfinite(np.asarray(v)))
     n, e1, e2 = (np.asarray(out.n_s_c), np.asarray(out.e1_c), np.asarray(out.e2_c))
+    # Unit norm and the cross product: a few float32 ulps (1e-7) of unit vectors. theta vs
+    # acos(n_z): acos turns a rounding d of n_z near 1 into sqrt(2 d) = 7e-4 rad for d = 4 ulp.
     assert abs(np.linalg.norm(n) - 1) < 1e-5 and n[2] > 0
     np.testing.assert_allclose(np.cross(e1, e2), n, atol=1e-4)
     assert abs(math.acos(min(1.0, float(n[2]))) - float(out.theta_rad)) < 1e-3
@@ -410,20 +425,30 @@ def test_degenerate_frames_fall_back(name, intr, estimate):
 
 def test_tool_given_as_a_pixel(intr, render, estimate):
     """The tool axis as the ray through the principal point: the same estimate as the
-    optical axis through TOOL_C (the same line)."""
+    optical axis through TOOL_C (the same line). Two descriptions of one line give patch
+    weights that differ by rounding; the JAX side is compared in float64 (rounding ~N eps64
+    ~ 3e-12 rad on the normal, whose eigenvalue gap is most of the trace), the Open3D side
+    computes in float64 itself. 1e-3 deg = 1.7e-5 rad: a wrong axis moves it by degrees."""
     s = sc.paper_surface()
     p, R, _ = _pose_over(s, 0.0, 0.05, 0.15, 10.0, 0.0)
     depth = np.asarray(render(*_f32(_heights(s), p, R)))
     point_c, axis_c = cam.tool_axis_from_pixel(intr.cx, intr.cy, intr)
-    point_j, axis_j = _f32(point_c, axis_c)
-    out_j = pj.estimate_jax(jnp.asarray(depth), intr, point_j, None, None, 0.0, axis_j)
+    with jax.enable_x64(True):
+        d64, tool64 = jnp.asarray(depth, jnp.float64), jnp.asarray(TOOL_C, jnp.float64)
+        point_j, axis_j = (jnp.asarray(x, jnp.float64) for x in (point_c, axis_c))
+        out_j = pj.estimate_jax(d64, intr, point_j, None, None, 0.0, axis_j)
+        ref_j = pj.estimate_jax(d64, intr, tool64)
     out_o = po.estimate_open3d(depth, intr, point_c, None, None, 0.0, axis_c)
-    for by_pixel, by_point in zip((out_j, out_o), _both(depth, intr, estimate)):
+    ref_o = po.estimate_open3d(depth, intr, TOOL_C)
+    for by_pixel, by_point in ((out_j, ref_j), (out_o, ref_o)):
         assert float(by_pixel.valid) == 1.0
         assert cc.angle_deg(by_pixel.n_s_c, by_point.n_s_c) < 1e-3
 
 
 def test_one_plane_and_partial_nans_are_valid(intr, estimate):
+    """A constant depth back-projects every point to the same z exactly (z = depth), so the
+    covariance's z row is exactly zero: l_s = 0 and n = [0, 0, 1] up to the eigensolver's
+    few ulps, on any CPU."""
     plane = _plane_depth(intr)
     holes = plane.copy()
     holes[::3, ::2] = np.nan
@@ -477,7 +502,40 @@ def test_region_growing_keeps_a_smooth_curved_surface_in_one_region():
 # JAX pipeline: jit, vmap, grad
 
 
-def test_estimate_jax_vmaps_like_a_loop(intr, render, estimate):
+def _f64(tree):
+    return jax.tree.map(lambda x: jnp.asarray(x, jnp.float64), tree)
+
+
+def _final_eigenvalues(depth, intr, tool, last, t, monkeypatch) -> np.ndarray:
+    """Eigenvalues (3,) of the covariance `estimate_jax` ends with (eager call, spied)."""
+    seen = []
+    real = pj.eigh_sym3
+
+    def spy(S, gap_rel=1.0e-6):
+        lam, V = real(S, gap_rel)
+        seen.append(np.asarray(lam))
+        return lam, V
+
+    with monkeypatch.context() as mp:
+        mp.setattr(pj, "eigh_sym3", spy)
+        pj.estimate_jax(depth, intr, tool, None, last, t)
+    return seen[-1]
+
+
+# vmapped and looped calls are different XLA programs: their sums over the N = H W pixels run
+# in different orders (and, in float32, with CPU-dependent vector widths and FMA). A weighted
+# covariance entry then differs by up to ~N eps tr(S); PCA turns that into an eigenvector
+# change of that over the gap to the nearest eigenvalue (first-order perturbation), and the
+# two reweightings (n_irls) feed it back once more each: c = 8 covers mean subtraction and
+# both. In float32 the bound is ~1e-3 for a round patch (e1's gap is small), useless as a
+# test, and the measured differences are CPU-dependent (1.7e-5 on an Intel Xeon, below 1e-5
+# on an AMD EPYC); so the batching logic is checked in float64, where it is ~1e-9.
+VMAP_PERTURBATION_FACTOR = 8
+
+
+def test_estimate_jax_vmaps_like_a_loop(intr, render, estimate, monkeypatch):
+    """vmap over frames (one degenerate) equals the loop of single calls, in float64, within
+    the rounding bound of each frame's PCA (see above)."""
     s = sc.paper_surface()
     H = _heights(s)
     rng = np.random.default_rng(SEED)
@@ -489,39 +547,64 @@ def test_estimate_jax_vmaps_like_a_loop(intr, render, estimate):
         frames.append(np.array(render(*_f32(H, p, R))))
         times.append(0.3 * k)
     frames[2][:] = 0.0  # one degenerate frame inside the batch
-    D = jnp.asarray(np.stack(frames))
-    lasts = jax.tree.map(lambda x: jnp.stack([x] * 4), LAST)
-    tool = jnp.asarray(TOOL_C, jnp.float32)
-    batched = jax.jit(jax.vmap(lambda d, last, t: pj.estimate_jax(d, intr, tool, None, last, t)))(
-        D, lasts, jnp.asarray(times, jnp.float32)
-    )
-    for k in range(4):
-        one = estimate(D[k], tool, LAST, jnp.float32(times[k]))
-        for a, b in zip(
-            jax.tree.leaves(one), jax.tree.leaves(jax.tree.map(lambda x: x[k], batched))
-        ):
-            np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-5)
+    with jax.enable_x64(True):
+        D = jnp.asarray(np.stack(frames), jnp.float64)
+        last = _f64(LAST)
+        lasts = jax.tree.map(lambda x: jnp.stack([x] * 4), last)
+        tool = jnp.asarray(TOOL_C, jnp.float64)
+        ts = jnp.asarray(times, jnp.float64)
+        batched = jax.jit(jax.vmap(lambda d, la, t: pj.estimate_jax(d, intr, tool, None, la, t)))(
+            D, lasts, ts
+        )
+        eps = np.finfo(np.float64).eps
+        n_pix = intr.width * intr.height
+        for k in range(4):
+            one = estimate(D[k], tool, last, ts[k])
+            if float(one.valid) > 0.5:
+                lam = _final_eigenvalues(D[k], intr, tool, last, ts[k], monkeypatch)
+                gap = min(lam[1] - lam[0], lam[2] - lam[1])
+                tol = VMAP_PERTURBATION_FACTOR * n_pix * eps * lam.sum() / gap
+                assert tol < 1e-6, (k, lam)  # the check is meaningful for these frames
+            else:
+                tol = 0.0  # a fallback repeats `last` exactly
+            for a, b in zip(
+                jax.tree.leaves(one), jax.tree.leaves(jax.tree.map(lambda x: x[k], batched))
+            ):
+                assert np.asarray(a).dtype == np.float64
+                np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=tol)
     assert list(np.asarray(batched.valid)) == [1.0, 1.0, 0.0, 1.0]
 
 
+# Per pixel, a depth is ~100 roundings (48 march steps, 3 refinements, the noise model) of
+# magnitude <= 0.3 m: ~100 * 0.3 m * eps. In float32 that is 2e-6 m, and the noise model's
+# 0.1 mm quantisation turns a rounding difference at a quantisation boundary into a 1e-4 m
+# jump (expected on a few pixels per frame whenever the two programs round differently, which
+# depends on the CPU's FMA and vector code); in float64 it is 7e-15 m and a boundary is hit
+# with probability ~1e-10 per pixel. So the batching logic is checked in float64.
+FRAME_VMAP_ATOL_M = 1e-12
+
+
 def test_frame_jax_vmaps_over_poses_and_terrains(intr_small):
-    """Batched terrains and poses (the `in_axes` way of batching scenes) equal a loop."""
+    """Batched terrains and poses (the `in_axes` way of batching scenes) equal a loop
+    (float64, see above)."""
     surfs = [sc.paper_surface(), sc.bump(0.02, 0.05)]
-    Hs = jnp.asarray(np.stack([_heights(s) for s in surfs]))
     poses = [_pose_over(s, 0.02, -0.03, 0.15, 15.0, 60.0 * k) for k, s in enumerate(surfs)]
-    P = jnp.asarray(np.stack([p for p, _, _ in poses]), jnp.float32)
-    R = jnp.asarray(np.stack([r for _, r, _ in poses]), jnp.float32)
     noise = dn.DepthNoiseParams()
     keys = jax.random.split(jax.random.key(SEED), 2)
 
     def frame(h, p, r, k):
         return pj.frame_jax(h, p, r, intr_small, noise, k)
 
-    batched = jax.jit(jax.vmap(frame))(Hs, P, R, keys)
-    for k in range(2):
-        np.testing.assert_allclose(
-            batched[k], jax.jit(frame)(Hs[k], P[k], R[k], keys[k]), atol=1e-6
-        )
+    with jax.enable_x64(True):
+        Hs = jnp.asarray(np.stack([_heights(s) for s in surfs]), jnp.float64)
+        P = jnp.asarray(np.stack([p for p, _, _ in poses]), jnp.float64)
+        R = jnp.asarray(np.stack([r for _, r, _ in poses]), jnp.float64)
+        batched = jax.jit(jax.vmap(frame))(Hs, P, R, keys)
+        assert batched.dtype == jnp.float64
+        for k in range(2):
+            np.testing.assert_allclose(
+                batched[k], jax.jit(frame)(Hs[k], P[k], R[k], keys[k]), atol=FRAME_VMAP_ATOL_M
+            )
     assert not np.allclose(batched[0], batched[1])
 
 
@@ -532,8 +615,16 @@ def test_gradients_are_finite_and_match_finite_differences(intr_small):
     s = sc.paper_surface()
     x, y = 0.01, 0.05
     p0, _, _ = _pose_over(s, x, y, 0.15, 0.0, 0.0)
-    H0 = jnp.asarray(_heights(s))
+    with jax.enable_x64(True):
+        _check_theta_gradients(intr, jnp.asarray(_heights(s), jnp.float64), p0)
+    # Gradients of a degenerate (fallback) frame are finite too (zero), in float32.
     tool = jnp.asarray(TOOL_C, jnp.float32)
+    g0 = jax.grad(lambda d: pj.estimate_jax(d, intr, tool).theta_rad)(jnp.zeros(intr.shape))
+    assert np.all(np.isfinite(np.asarray(g0))) and not np.any(np.asarray(g0))
+
+
+def _check_theta_gradients(intr, H0, p0):
+    tool = jnp.asarray(TOOL_C, H0.dtype)
 
     def theta(tilt_rad, amp):
         R = jnp.array(
@@ -544,7 +635,7 @@ def test_gradients_are_finite_and_match_finite_differences(intr_small):
             ]
         )
         H = 0.02 + amp * (H0 - 0.02)  # scale the paper's sinusoid about its mean
-        d = pj.frame_jax(H, jnp.asarray(p0, jnp.float32), R, intr)
+        d = pj.frame_jax(H, jnp.asarray(p0, H0.dtype), R, intr)
         return pj.estimate_jax(d, intr, tool).theta_rad
 
     vg = jax.jit(jax.value_and_grad(theta, argnums=(0, 1)))  # one compile for both
@@ -552,8 +643,9 @@ def test_gradients_are_finite_and_match_finite_differences(intr_small):
     def f(t, a):
         return vg(t, a)[0]
 
-    t0, a0 = jnp.float32(0.12), jnp.float32(1.0)
+    t0, a0 = jnp.asarray(0.12, H0.dtype), jnp.asarray(1.0, H0.dtype)
     _, (g_t, g_a) = vg(t0, a0)
+    assert g_t.dtype == H0.dtype
     assert np.isfinite(float(g_t)) and np.isfinite(float(g_a))
     eps_t, eps_a = 2e-3, 2e-2
     fd_t = (f(t0 + eps_t, a0) - f(t0 - eps_t, a0)) / (2 * eps_t)
@@ -561,9 +653,6 @@ def test_gradients_are_finite_and_match_finite_differences(intr_small):
     print("d theta / d tilt", float(g_t), float(fd_t), "d theta / d amp", float(g_a), float(fd_a))
     assert abs(float(g_t) - float(fd_t)) < GRAD_RTOL * abs(float(fd_t)) + GRAD_ATOL
     assert abs(float(g_a) - float(fd_a)) < GRAD_RTOL * abs(float(fd_a)) + GRAD_ATOL
-    # Gradients of a degenerate (fallback) frame are finite too (zero).
-    g0 = jax.grad(lambda d: pj.estimate_jax(d, intr, tool).theta_rad)(jnp.zeros(intr.shape))
-    assert np.all(np.isfinite(np.asarray(g0))) and not np.any(np.asarray(g0))
 
 
 def test_eigh_sym3_gradient_is_finite_at_repeated_eigenvalues():
@@ -571,17 +660,21 @@ def test_eigh_sym3_gradient_is_finite_at_repeated_eigenvalues():
     f = lambda S: jnp.sum(pj.eigh_sym3(S)[1][:, 0] ** 3) + jnp.sum(pj.eigh_sym3(S)[0])  # noqa: E731
     g = jax.grad(f)(S)
     assert np.all(np.isfinite(np.asarray(g)))
-    # Away from degeneracy it is the exact derivative (central differences in float32).
+    # Away from degeneracy it is the exact derivative: central differences in float64
+    # (rounding ~eps64 |h| / 2e-3 ~ 1e-12; in float32 it would be ~1e-4, CPU-dependent), so
+    # what remains is their O(step^2) truncation, well inside 1e-2 relative.
     rng = np.random.default_rng(SEED)
     A = rng.normal(size=(3, 3))
-    S = jnp.asarray(A @ A.T + np.diag([0.0, 1.0, 2.0]), jnp.float32)
     dS = rng.normal(size=(3, 3))
-    dS = jnp.asarray(dS + dS.T, jnp.float32)
+    with jax.enable_x64(True):
+        S = jnp.asarray(A @ A.T + np.diag([0.0, 1.0, 2.0]), jnp.float64)
+        dS = jnp.asarray(dS + dS.T, jnp.float64)
 
-    def h(S):
-        lam, V = pj.eigh_sym3(S)
-        return jnp.abs(V[:, 0]) @ jnp.array([1.0, 2.0, 3.0]) + lam[0]
+        def h(S):
+            lam, V = pj.eigh_sym3(S)
+            return jnp.abs(V[:, 0]) @ jnp.array([1.0, 2.0, 3.0]) + lam[0]
 
-    jvp = jax.jvp(h, (S,), (dS,))[1]
-    fd = (h(S + 1e-3 * dS) - h(S - 1e-3 * dS)) / 2e-3
+        jvp = jax.jvp(h, (S,), (dS,))[1]
+        fd = (h(S + 1e-3 * dS) - h(S - 1e-3 * dS)) / 2e-3
+        assert jvp.dtype == jnp.float64
     assert abs(float(jvp) - float(fd)) < 1e-2 * abs(float(fd)) + 1e-3

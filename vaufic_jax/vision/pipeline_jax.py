@@ -191,8 +191,8 @@ def estimate_jax(
         e2_c=e2,
         l_s=l_s,
         theta_rad=theta,
-        valid=jnp.float32(1.0),
-        capture_time_s=jnp.asarray(capture_time_s, jnp.float32),
+        valid=jnp.ones((), n.dtype),
+        capture_time_s=jnp.asarray(capture_time_s, n.dtype),
     )
     finite = jnp.all(jnp.stack([jnp.all(jnp.isfinite(x)) for x in (n, e1, e2, l_s, theta)]))
     return VisionOutput.select(good & finite, new, last)

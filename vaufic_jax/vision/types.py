@@ -11,6 +11,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
+from vaufic_jax._dtypes import default_float
 from vaufic_jax._pytree import pytree_dataclass
 from vaufic_jax.errors import Error
 
@@ -33,7 +34,7 @@ class VisionOutput:
     l_s: () local curvature |lambda_3 / tr(Sigma)| (paper Eq:localcurvature), lambda_3 the
         smallest eigenvalue of the segment's covariance Sigma. Unitless, in [0, 1/3].
     theta_rad: () |acos(n_s_c . [0, 0, 1])| (paper eq:visual_error), rad, in [0, pi/2].
-    valid: () float32, 1.0 if this frame gave a usable estimate, 0.0 if it is a fallback.
+    valid: () float, 1.0 if this frame gave a usable estimate, 0.0 if it is a fallback.
     capture_time_s: () capture time of the frame this output was computed from, s. In a
         fallback the geometry fields are older (the last valid frame's); the capture time is
         still this frame's (the choice the paper leaves open: the output is "released" for
@@ -50,15 +51,17 @@ class VisionOutput:
 
     @staticmethod
     def default(capture_time_s: float = 0.0) -> "VisionOutput":
-        """The output before any valid frame: n = [0, 0, 1], theta = 0, l_s = 0, valid = 0."""
+        """The output before any valid frame: n = [0, 0, 1], theta = 0, l_s = 0, valid = 0;
+        in the library's float dtype (`vaufic_jax._dtypes`)."""
+        f = default_float()
         return VisionOutput(
-            n_s_c=jnp.array([0.0, 0.0, 1.0], jnp.float32),
-            e1_c=jnp.array([1.0, 0.0, 0.0], jnp.float32),
-            e2_c=jnp.array([0.0, 1.0, 0.0], jnp.float32),
-            l_s=jnp.float32(0.0),
-            theta_rad=jnp.float32(0.0),
-            valid=jnp.float32(0.0),
-            capture_time_s=jnp.float32(capture_time_s),
+            n_s_c=jnp.array([0.0, 0.0, 1.0], f),
+            e1_c=jnp.array([1.0, 0.0, 0.0], f),
+            e2_c=jnp.array([0.0, 1.0, 0.0], f),
+            l_s=jnp.zeros((), f),
+            theta_rad=jnp.zeros((), f),
+            valid=jnp.zeros((), f),
+            capture_time_s=jnp.asarray(capture_time_s, f),
         )
 
     @staticmethod
@@ -66,10 +69,8 @@ class VisionOutput:
         """A degenerate frame's output: `last`'s geometry (so the last valid normal, or the
         default before any valid frame) with valid = 0; capture time of this frame if given."""
         t = last.capture_time_s if capture_time_s is None else capture_time_s
-        return last.replace(
-            valid=jnp.zeros_like(jnp.asarray(last.valid, jnp.float32)),
-            capture_time_s=jnp.asarray(t, jnp.float32),
-        )
+        f = jnp.result_type(last.valid, default_float())
+        return last.replace(valid=jnp.zeros((), f), capture_time_s=jnp.asarray(t, f))
 
     @staticmethod
     def select(ok: Any, new: "VisionOutput", last: "VisionOutput") -> "VisionOutput":
