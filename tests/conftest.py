@@ -2,6 +2,14 @@
 controller functions (each compile of `controller.step` costs seconds on 2 cores).
 
 `vaufic_jax` is imported before jax so its XLA CPU flag is in place.
+
+Tolerances: a float32 tolerance is a bound of the rounding analysis (n roundings of values of
+size s, times the computation's condition), written beside it; such a bound holds on every
+IEEE CPU, whatever its vector width, FMA contraction or summation order. Where two float32
+computations round differently by design (vmap vs loop, two XLA programs, finite
+differences) and the difference is amplified (eigenvectors, quantisation, contact), the test
+checks the logic in float64 (`jax.enable_x64(True)`) instead: a tolerance measured on one CPU
+is not a tolerance (docs/mjx_facts.md, fact 4).
 """
 
 import functools

@@ -37,6 +37,10 @@ SEED = 0
 N_ENVS = 4
 DURATION_S = 0.3
 RUN = dict(vision="oracle", duration_s=DURATION_S, progress=False)
+# Chunk widths / device counts compile different XLA programs whose float32 rounding differs
+# by ulps (also from CPU to CPU); the contact dynamics amplify such a seed to ~6e-4 relative
+# on the metrics after 0.3 s (vaufic_jax.batch, measured). The amplification is the dynamics'
+# property and the seed is ulp-sized on any CPU, so the bound holds with a 16x margin.
 CROSS_WIDTH_RTOL = 1e-2
 CROSS_WIDTH_ATOL = 1e-3  # in each column's unit (mm, N, deg, J, N m, s, fraction)
 IK_POS_TOL_M = 2e-4  # solve_ik converges to 1e-4 m

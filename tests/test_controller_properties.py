@@ -29,13 +29,33 @@ SMOOTH = Smoothing(enabled=True)
 N_SEQ = 240  # rollout length shared with test_controller_reference.py (one compile)
 
 # --- named tolerances ---------------------------------------------------------------------
-TANK_TOL_J = 1e-5  # float32 rounding of one tank update near its limits (ulp(32 J) ~ 4e-6)
-BALANCE_TOL_J = 1e-3  # accumulated float32 rounding of a 240-step energy balance [J]
-ROT_ATOL = 1e-5  # orthonormality, endpoints, geodesic distances of float32 rotations
+# One float32 tank update S + dt (credit - sigma P): the product's rounding (eps32 times a draw
+# of at most S - S_min < 31 J: 1.9e-6 J) and the sum's (ulp(32 J) / 2 = 1.9e-6 J), so a tank
+# ends at most ~4e-6 J below its lower limit, on any CPU (an FMA only drops a rounding).
+TANK_TOL_J = 1e-5
+# A guarded port's injection vs its bound over the 240 steps of the hand-made trajectories
+# below: 240 S roundings (240 * 1.9e-6 J) plus the info signals' powers recomputed outside the
+# tank (a 6-term dot, 6 eps32 |v| |f| dt <= 6 * 6e-8 * 0.75 m/s * 150 N * 10 ms = 4e-7 J a
+# step): <= 6e-4 J. The random trajectories of the energy-balance test reach 45 J a step,
+# where the same count gives ~4e-3 J: that identity is checked in float64 instead
+# (BALANCE64_TOL_J: 240 * 45 J * eps64 * ~10 roundings = 2.4e-11 J).
+BALANCE_TOL_J = 1e-3
+TANK64_TOL_J = 1e-10
+BALANCE64_TOL_J = 1e-9
+# Orthonormality, endpoints, geodesic distances of float32 rotations: products of <= ~5
+# rotations, each entry ~3 roundings per product of O(1) values: 15 * 6e-8 = 1e-6 (any CPU).
+ROT_ATOL = 1e-5
 FD_EPS = 1e-5  # central-difference step, relative to max(|parameter|, 0.1)
 FD_RTOL = 1e-5  # float64 autodiff vs central differences, relative to |FD| (truncation)
 FD_ATOL = 1e-8  # plus absolute: float64 rounding of O(30) outputs over a 2e-6 step
-TRANSFORM_RTOL = 1e-5  # vmap / jit vs the plain loop (float32, same ops)
+# vmap vs the loop of jitted calls: two XLA programs, whose float32 rounding differs by the
+# CPU's FMA contraction, vector width and summation order. The batching logic is checked in
+# float64: a public function here is <= ~100 operations (controller.step ~2000) with O(1)
+# condition on the generators' ranges, so the two programs agree to ~100 eps64 = 2e-14
+# relative (2000 eps64 = 4e-13 for step); a switch (heaviside, trigger, branch) could flip
+# only for an input within that distance of its threshold, which the fixed draws are not.
+TRANSFORM_RTOL = 1e-12
+STEP_VMAP_RTOL = 1e-10
 
 
 def rotvec_strategy(max_angle=np.pi - 0.05):
@@ -130,7 +150,9 @@ def _rodrigues(w):
     return np.eye(3) + np.sin(t) / t * K + (1 - np.cos(t)) / t**2 * (K @ K)
 
 
-def random_trajectory(seed, *, dt, v_scale, jump_m, pull, lam_scale, f_scale, l_s_burst, n=N_SEQ):
+def random_trajectory(
+    seed, *, dt, v_scale, jump_m, pull, lam_scale, f_scale, l_s_burst, n=N_SEQ, dtype=np.float32
+):
     """A plausible random motion: AR(1) twist integrated into the pose, with pose jumps
     (disturbances that stretch the spring) and a pull back toward the start at rate `pull`
     [1/s] (the spring releasing its energy: the impedance tank pays), misalignment bursts
@@ -164,7 +186,7 @@ def random_trajectory(seed, *, dt, v_scale, jump_m, pull, lam_scale, f_scale, l_
         n_s_0=n_s,
         l_s=rng.uniform(0, 1, n) * np.where(burst, l_s_burst, 0.01),
     )
-    arrays = {k: jnp.asarray(np.asarray(a, np.float32)) for k, a in arrays.items()}
+    arrays = {k: jnp.asarray(np.asarray(a, dtype)) for k, a in arrays.items()}
     sensed = ctl.Sensed(vision_ok=jnp.asarray(rng.uniform(size=n) < 0.7), **arrays)
     return sensed, p0, np.eye(3)
 
@@ -191,7 +213,7 @@ DRAIN = dict(zip(_ARG_NAMES, (1, -2.0, 0.0, -0.7, 20.0, -4.0, 15.0, 0.0, 0.3, 0.
 FILL = dict(zip(_ARG_NAMES, (2, -2.0, 0.3, -4.0, 0.0, 1.0, 1.0, 2.0, 0.95, 0.9, 2.0)))
 
 
-def _run_trajectory(controller_fns, options, **kw):
+def _run_trajectory(controller_fns, options, dtype=np.float32, **kw):
     S_ti_0 = 1.001 + kw["u_ti"] * 30.998  # inside the limits after float32 rounding of x_t(0)
     S_tf_0 = 1.001 + kw["u_tf"] * 0.998
     K = 10 ** kw["log_K"]
@@ -213,15 +235,16 @@ def _run_trajectory(controller_fns, options, **kw):
         lam_scale=10 ** kw["log_lam"],
         f_scale=kw["f_scale"],
         l_s_burst=kw["l_s_burst"],
+        dtype=dtype,
     )
     # Through numpy: paper_policy()'s scalars are weakly typed, and a weak-typed pytree would
     # compile the rollout a second time (the reference test passes strongly typed float32).
     policy = jax.tree.map(lambda x: jnp.asarray(np.asarray(x)), paper_policy())
-    state0 = ctl.init(params, jnp.asarray(p0, jnp.float32), jnp.asarray(R0, jnp.float32), policy)
+    state0 = ctl.init(params, jnp.asarray(p0, dtype), jnp.asarray(R0, dtype), policy)
     out = controller_fns.rollout(options)(
-        params, state0, sensed, policy, jnp.full(N_SEQ, dt, jnp.float32)
+        params, state0, sensed, policy, jnp.full(N_SEQ, dt, dtype)
     )
-    return params, state0, np.float32(dt), jax.tree.map(np.asarray, out)
+    return params, state0, dtype(dt), jax.tree.map(np.asarray, out)
 
 
 @pytest.mark.parametrize("smooth", [False, True], ids=["exact", "smooth"])
@@ -266,9 +289,11 @@ def test_tanks_energy_balance_and_passivity(controller_fns, **kw):
         S_t[k+1] = min(S_t[k] + (credit - paid)[k], S_t,max)              (each tank, each k)
         S_t(K) - S_t(0) = sum(credit - paid) - (energy clipped at the upper limit)
         sum injected <= (S_ti(0) - S_ti,min) + (S_tf(0) - S_tf,min) + sum credited."""
-    params, state0, dt, (_, states, infos) = _run_trajectory(
-        controller_fns, ctl.ControllerOptions(), **kw
-    )
+    with jax.enable_x64(True):  # the identity, in float64 (see BALANCE_TOL_J)
+        params, state0, dt, (_, states, infos) = _run_trajectory(
+            controller_fns, ctl.ControllerOptions(), np.float64, **kw
+        )
+        assert states.S_ti_j.dtype == np.float64
     acc = _energy_accounts(float(dt), infos)
     totals = {}
     for tank in ("i", "f"):
@@ -281,14 +306,14 @@ def test_tanks_energy_balance_and_passivity(controller_fns, **kw):
         S_max = float(getattr(params, f"S_t{tank}_max_j"))
         delta = acc[f"credit_{tank}"] - acc[f"paid_{tank}"]
         unclipped = S[:-1] + delta
-        np.testing.assert_allclose(S[1:], np.minimum(unclipped, S_max), atol=TANK_TOL_J)
+        np.testing.assert_allclose(S[1:], np.minimum(unclipped, S_max), atol=TANK64_TOL_J)
         clipped = np.maximum(unclipped - S_max, 0.0).sum()
-        assert S[-1] - S[0] == pytest.approx(delta.sum() - clipped, abs=BALANCE_TOL_J)
+        assert S[-1] - S[0] == pytest.approx(delta.sum() - clipped, abs=BALANCE64_TOL_J)
         totals[tank] = S[0] - float(getattr(params, f"S_t{tank}_min_j"))
     credited = (acc["credit_i"] + acc["credit_f"]).sum()
     injected = np.cumsum(acc["injected"])  # the bound holds at every k, not only at the end
     credited_k = np.cumsum(acc["credit_i"] + acc["credit_f"])
-    assert np.all(injected <= totals["i"] + totals["f"] + credited_k + BALANCE_TOL_J), (
+    assert np.all(injected <= totals["i"] + totals["f"] + credited_k + BALANCE64_TOL_J), (
         injected.max(),
         totals,
         credited,
@@ -731,6 +756,11 @@ def _grad_all_floats(fn, args):
     return jax.grad(loss)([x for x, m in zip(leaves, mask, strict=True) if m])
 
 
+def _f64(tree):
+    """Float leaves as float64 (call inside jax.enable_x64); bools and ints unchanged."""
+    return jax.tree.map(lambda x: np.asarray(x, np.float64) if _is_float(x) else x, tree)
+
+
 def _assert_trees_close(a, b, rtol=TRANSFORM_RTOL):
     for x, y in zip(jax.tree.leaves(a), jax.tree.leaves(b), strict=True):
         x, y = np.asarray(x), np.asarray(y)
@@ -742,18 +772,23 @@ def _assert_trees_close(a, b, rtol=TRANSFORM_RTOL):
 
 @pytest.mark.parametrize("name,fn,gen", TRANSFORM_CASES, ids=[c[0] for c in TRANSFORM_CASES])
 def test_public_function_transforms(name, fn, gen):
-    """jax.jit; jax.vmap over a batch of 4 equals the loop of jitted single calls; jax.grad of
-    the sum of the float outputs w.r.t. every float input is finite."""
+    """jax.jit and jax.vmap in float32 (the library's dtype), and jax.grad of the sum of the
+    float outputs w.r.t. every float input is finite; jax.vmap over a batch of 4 equals the
+    loop of jitted single calls (checked in float64, see TRANSFORM_RTOL)."""
     rng = np.random.default_rng(zlib.crc32(name.encode()))
     batch = [gen(rng) for _ in range(4)]
-    jitted = jax.jit(fn)
-    loop = [jitted(*args) for args in batch]
     stacked = jax.tree.map(lambda *xs: np.stack(xs), *batch)
-    vout = jax.jit(jax.vmap(fn))(*stacked)
-    for k, out in enumerate(loop):
-        _assert_trees_close(jax.tree.map(lambda x, k=k: x[k], vout), out)  # vmap == loop
+    vout32 = jax.jit(jax.vmap(fn))(*stacked)
+    assert all(np.asarray(x).dtype != np.float64 for x in jax.tree.leaves(vout32)), name
     g = jax.jit(lambda a: _grad_all_floats(fn, a))(batch[0])
     assert all(np.all(np.isfinite(x)) for x in jax.tree.leaves(g)), name
+    with jax.enable_x64(True):
+        batch64, stacked64 = _f64(batch), _f64(stacked)
+        jitted = jax.jit(fn)
+        loop = [jitted(*args) for args in batch64]
+        vout = jax.jit(jax.vmap(fn))(*stacked64)
+    for k, out in enumerate(loop):
+        _assert_trees_close(jax.tree.map(lambda x, k=k: x[k], vout), out)  # vmap == loop
 
 
 # ============================================================================================
@@ -815,13 +850,14 @@ def test_input_cases_cover_every_public_controller_function():
 )
 def test_public_functions_take_python_scalars_and_numpy(name, fn, gen, vectors):
     """Each public function called eagerly with Python scalars and numpy arrays gives what it
-    gives for the same values as JAX arrays. Same float32 values and ops, so the results agree
-    to rounding (TRANSFORM_RTOL, as vmap vs loop); float64 numpy vectors may be combined in
-    numpy before JAX rounds them (a few float32 ulps, within the same tolerance)."""
+    gives for the same values as JAX arrays: bitwise, on any CPU, since `array_args` turns
+    them into the same float32 arrays (the float64 vectors hold float32 values, so the
+    conversion is exact) and the same primitives run on them."""
     args = gen(np.random.default_rng(zlib.crc32(name.encode())))
     ref = fn(*jax.tree.map(jnp.asarray, args))
     out = fn(*_as_user_inputs(args, vectors))
-    _assert_trees_close(out, ref, rtol=TRANSFORM_RTOL if name != "controller.step" else 1e-4)
+    for x, y in zip(jax.tree.leaves(out), jax.tree.leaves(ref), strict=True):
+        np.testing.assert_array_equal(np.asarray(x), np.asarray(y), err_msg=name)
     for x in jax.tree.leaves(out):
         assert np.asarray(x).dtype != np.float64, (name, "float64 leaked without x64")
 
@@ -833,12 +869,14 @@ def test_step_jit_vmap_equals_loop(controller_fns):
         (_params_np(rng), _ctl_state_np(rng), _sensed_np(rng), _policy_args(rng)) for _ in range(4)
     ]
     step = controller_fns.step(GUARDED)
-    loop = [step(*args, jnp.float32(1e-3)) for args in batch]
     stacked = jax.tree.map(lambda *xs: np.stack(xs), *batch)
     vstep = jax.jit(jax.vmap(lambda *a: ctl.step(*a, dt=1e-3, options=GUARDED)))
-    vout = vstep(*stacked)
+    with jax.enable_x64(True):  # the batching logic in float64 (see TRANSFORM_RTOL)
+        loop = [step(*args, np.float64(1e-3)) for args in _f64(batch)]
+        vout = vstep(*_f64(stacked))
+        assert vout[0].dtype == jnp.float64
     for k, out in enumerate(loop):
-        _assert_trees_close(jax.tree.map(lambda x: x[k], vout), out, rtol=1e-4)
+        _assert_trees_close(jax.tree.map(lambda x: x[k], vout), out, rtol=STEP_VMAP_RTOL)
 
 
 # ============================================================================================

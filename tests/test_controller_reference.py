@@ -50,13 +50,20 @@ from vaufic_jax.reference.numpy_controller import step as ref_step
 from vaufic_jax.reference.numpy_controller import stiffness_0 as ref_stiffness_0
 
 # --- named tolerances (float32 library vs float64 reference) -------------------------------
-ROT_ATOL = 3e-6  # rotation matrix entries, rotation vector components [rad]
-VEC_RTOL = 2e-5  # relative, on vectors of O(1) conditioning (errors, gains, forces)
-ANGLE_ATOL = 2e-5  # theta [rad] (atan2 in JAX vs the paper's acos here)
-RHO_ATOL = 2e-6  # rho_align, rho_frc, valves (dimensionless, in [0, 1])
-ENERGY_ATOL_J = 2e-5  # one tank step [J] (S ~ 30 J in float32: ulp ~ 2e-6)
-TAU_RTOL = 1e-4  # tau relative to max(|tau|, 1): sums of products of O(100) terms
-SEQ_ENERGY_ATOL_J = 2e-3  # tank energy after 240 steps of float32 accumulation [J]
+# Both sides see the same float32-rounded inputs (f32 below), so the difference is the float32
+# rounding of the library's own operations: n roundings of size-s values differ from exact by
+# at most n eps32 s / 2 (eps32 = 1.2e-7), times the operation's condition. That bound holds on
+# any IEEE CPU (vector width, FMA contraction and summation order only change which value
+# inside it comes out); the counts below are per quantity.
+ROT_ATOL = 3e-6  # rotation entries / vectors [rad]: ~20 roundings of O(1) values: 1.2e-6
+VEC_RTOL = 2e-5  # vectors of O(1) conditioning: <= ~100 roundings: 6e-6 relative
+ANGLE_ATOL = 2e-5  # theta [rad]: atan2 of a float32 cross and dot product, ~20 roundings
+RHO_ATOL = 2e-6  # rho_align, rho_frc, valves in [0, 1]: ~10 roundings of O(1): 6e-7
+ENERGY_ATOL_J = 2e-5  # one tank step [J]: ~4 roundings of S <= 32 J (ulp 3.8e-6): 7.6e-6
+TAU_RTOL = 1e-4  # tau / max(|tau|, 1): sums of O(100) products, cancellation <= ~5: 3e-5
+# Along the 240-step sequence the rounding of each step adds (the law's states are not
+# amplified: bounded gains, clips): 240 * 7.6e-6 J = 1.8e-3 J, 240 * 6e-7 = 1.4e-4.
+SEQ_ENERGY_ATOL_J = 2e-3
 SEQ_RTOL = 2e-4  # rho_align, integral, tau along the 240-step trajectory (relative to scale)
 
 

@@ -1,7 +1,9 @@
 """The MJX loop (`rollout`, vision "oracle") against the reference loop (Python over C MuJoCo,
 float64 numpy controller) on the paper's wiping experiment.
 
-Why the tolerances are what they are:
+Why the tolerances are what they are (none depends on the CPU: another CPU changes the
+float32 side's rounding by ulps, the same size as here, and the amplification below is the
+dynamics', not the CPU's):
 - Free flight (before the pad first touches the surface, ~0.1 s): the only differences are
   float32 (MJX, the JAX controller) vs float64 (C MuJoCo, numpy) rounding. Nothing amplifies
   them, so the loops agree to micrometres and 1e-5 relative in torque.

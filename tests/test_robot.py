@@ -18,13 +18,18 @@ SURFACE_HEIGHT_M = 0.02
 
 # Tolerances.
 FK_DH_ATOL = 1e-9  # flange pose vs the DH product (float64, m and rotation entries)
+# MJX float32 vs C float64. Kinematics: a site position sums ~8 body offsets rotated by
+# float32 frames, ~40 roundings of values < 1 m at half an ulp (3e-8): 1.2e-6 m, on any CPU.
 MJX_POS_ATOL_M = 2e-6  # MJX float32 vs C float64: site positions
 MJX_ROT_ATOL = 2e-6  # site rotation matrix entries
 MJX_M_RTOL = 1e-4  # mass matrix, relative to its largest entry
 MJX_BIAS_RTOL = 1e-4  # qfrc_bias relative to its largest entry (>= 1 N m)
 MJX_QPOS_ATOL = 1e-6  # one step, rad
 MJX_QVEL_FREE_ATOL = 1e-4  # one step out of contact, rad/s
-MJX_QVEL_CONTACT_ATOL = 5e-4  # one step in contact, same contact set in both (measured 4e-5)
+# One step in contact: two Newton solvers (float32 MJX, float64 C) stop at slightly different
+# iterates; measured 4e-5 rad/s. Another CPU changes MJX's float32 rounding by ulps, which the
+# contact solve amplifies by its condition (the same on every CPU), so 12x the measured value.
+MJX_QVEL_CONTACT_ATOL = 5e-4
 CONTACT_PENETRATION_M = 2e-4  # contact states: pad pressed this far into the flat surface
 MJX_JAC_ATOL = 2e-6  # J_0_ee entries (m or 1)
 LAMBDA_RTOL = 5e-4  # regularised Cartesian inertia vs the exact inverse, wiping poses

@@ -34,9 +34,13 @@ TRUTH_VS_C_FORCE_N = 0.5
 TRUTH_VS_C_MOMENT_NM = 0.06
 JT_W_VS_QFRC_NM = 1e-3  # J_ee^T w_on_robot vs qfrc_constraint (same MJX forces)
 NORMAL_FORCE_BAND_N = 2.0  # pressed normal force is 15 N +- this (the joint PD adds ~1.3 N)
-DEADBEAT_REL = 1e-5  # K_O dt = 1 on C data: r_{k+1} vs qfrc_constraint_k (measured < 1e-7)
+# K_O dt = 1 on C data: r_{k+1} vs qfrc_constraint_k. The float32 update is ~20 roundings of
+# values of the torques' scale: 20 * 6e-8 = 1.2e-6 relative (measured < 1e-7), on any CPU.
+DEADBEAT_REL = 1e-5
 NOISE_STD_REL = 0.07  # empirical std of the residual vs the filtered-noise formula
-PINV_REL = 1e-4  # damped pseudo-inverse of J^T recovers a wrench
+# Damped pseudo-inverse of J^T recovers a wrench: the damping's (1e-3 / sigma_min(J))^2 < 1e-4
+# bias (sensing.wrench_on_robot_from_torque) dominates float32 rounding (cond(J J^T) eps32).
+PINV_REL = 1e-4
 
 
 def _flat(height_m: float) -> np.ndarray:

@@ -14,10 +14,15 @@ from scipy.spatial.transform import Rotation
 
 from vaufic_jax import so3
 
-ROT_ATOL = 2e-6  # float32 rotation matrix entries
-VEC_ATOL = 2e-6  # float32 rotation vector components [rad], away from pi
-PI_ATOL = 2e-4  # rotation vector components within 1e-3 rad of pi (float32 conditioning)
-GRAD_ATOL = 1e-5
+# float32 against scipy in float64. Bounds from the rounding analysis, valid on any IEEE CPU
+# (FMA contraction and vector code change which float32 value comes out, not the bound):
+ROT_ATOL = 2e-6  # Rodrigues: ~10 roundings of entries <= 1, half an ulp each (3e-8): 3e-7
+VEC_ATOL = 2e-6  # log via the quaternion: ~15 roundings of O(1) values, away from pi
+# Within 1e-3 rad of pi the axis comes from the quaternion's vector part |v| ~ 1 but its angle
+# from w ~ 5e-4: a rounding of w (3e-8 of O(1) inputs, amplified by the 1 + tr cancellation,
+# ~1e3) moves the angle by ~6e-5 rad.
+PI_ATOL = 2e-4
+GRAD_ATOL = 1e-5  # Jacobian entries of exp at 0: a handful of roundings of O(1) terms
 
 exp_b = jax.jit(jax.vmap(so3.exp))
 log_b = jax.jit(jax.vmap(so3.log))
@@ -91,7 +96,7 @@ def test_log_of_identity_and_quaternion_sign():
     q = np.asarray(jax.jit(jax.vmap(so3.to_quaternion))(jnp.asarray(R)))
     q_ref = Rotation.from_matrix(R.astype(np.float64)).as_quat(scalar_first=True)
     q_ref *= np.sign(q_ref[:, :1])  # w >= 0
-    np.testing.assert_allclose(q, q_ref, atol=5e-6)
+    np.testing.assert_allclose(q, q_ref, atol=5e-6)  # Shepperd: ~20 roundings of O(1): 6e-7
     np.testing.assert_allclose(np.linalg.norm(q, axis=1), 1.0, atol=1e-6)
 
 
@@ -125,7 +130,8 @@ def test_gradient_near_pi_finite():
     w = jnp.asarray([0.0, 0.0, np.pi - 1e-4], jnp.float32)
     J = jac_log_exp(w)
     assert np.all(np.isfinite(J))
-    np.testing.assert_allclose(J, np.eye(3), atol=5e-2)  # float32 conditioning near pi
+    # 1e-4 rad from pi the axis is known to eps32 / 1e-4 = 6e-4 relative, J amplifies by <= ~10
+    np.testing.assert_allclose(J, np.eye(3), atol=5e-2)
 
 
 def test_power_endpoints_and_geodesic():
@@ -150,6 +156,8 @@ def test_angle_between_matches_acos():
     got = jax.jit(jax.vmap(so3.angle_between))(jnp.asarray(a), jnp.asarray(b))
     a64, b64 = a.astype(np.float64), b.astype(np.float64)
     cos = np.sum(a64 * b64, 1) / np.linalg.norm(a64, axis=1) / np.linalg.norm(b64, axis=1)
+    # atan2(|a x b|, a . b) in float32: ~10 roundings of O(|a||b|) values, relative to
+    # |a||b|: <= 10 * 6e-8 rad (acos is taken in float64 here)
     np.testing.assert_allclose(got, np.arccos(cos), atol=2e-6)
     assert float(so3.angle_between(jnp.array([0.0, 0, 1]), jnp.array([0.0, 0, 3]))) == 0.0
     assert float(

@@ -27,11 +27,15 @@ from vaufic_jax import controller, rollout, tuning
 from vaufic_jax.policy import paper_policy
 
 SEED = 0
-ROUND_TRIP_RTOL = 1e-6  # float32 exp(log(v))
-LOSS_RTOL = 1e-5  # JAX loss terms vs the numpy reference (float32 sums)
+ROUND_TRIP_RTOL = 1e-6  # float32 exp(log(v)): 2 roundings, exp amplifies log's by |log v| <= 9
+LOSS_RTOL = (
+    1e-5  # JAX float32 loss terms vs numpy float64: sums of 40 same-sign terms, 40 eps32 / 2
+)
 FD_RTOL = 1e-3  # float64 autodiff vs float64 central differences (measured ~1e-6)
 FD_STEP = 1e-5  # log-space step of the float64 differences
-F32_VS_F64_RTOL = 0.02  # the tuner's float32 gradient vs float64 (measured 0.1-0.3 %)
+F32_VS_F64_RTOL = (
+    0.02  # float32 vs float64 gradient (measured 0.1-0.3 %: rounding amplified by contact)
+)
 GRAD_HORIZON_S = 0.2  # first contact at ~0.09 s: 110 ms of contact, before the first
 # vision release (300 ms latency), so theta = l_s = 0
 GRAD_NAMES = ("K_max_ee", "C_m", "alpha", "K_p")

@@ -123,6 +123,8 @@ def test_open3d_pipeline_in_the_runner():
         res = run.drain()
     direct = po.estimate_open3d(plane, intr, tool)
     assert float(res[0].output.valid) == 1.0 and float(res[1].output.valid) == 0.0
+    # The same numpy / Open3D code on the same frame in a thread: float32 outputs of a float64
+    # computation, equal to within their rounding (6e-8 of unit vectors)
     for a, b in zip(vars(res[0].output).values(), vars(direct).values()):
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), atol=1e-6)
     np.testing.assert_allclose(res[1].output.n_s_c, res[0].output.n_s_c)
