@@ -21,6 +21,13 @@ fi
 
 py="${PYTHON:-python3}"
 if [ ! -x .venv/bin/python ]; then
+  if ! "$py" -c 'import sys; sys.exit(sys.version_info < (3, 11))' 2>/dev/null; then
+    found="not found"
+    command -v "$py" >/dev/null 2>&1 && found="$("$py" --version 2>&1)"
+    echo "vaufic_jax needs Python >= 3.11; '$py' is $found." >&2
+    echo "Set PYTHON=/path/to/python3.11 (or newer) and run the command again." >&2
+    exit 1
+  fi
   "$py" -m venv .venv
 fi
 stamp=.venv/.installed-$(sha1sum pyproject.toml | cut -c1-12)
