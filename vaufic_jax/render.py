@@ -8,6 +8,7 @@ libosmesa6). `render_video` returns None with the reason when the machine cannot
 from __future__ import annotations
 
 import pathlib
+import warnings
 
 import mujoco
 import numpy as np
@@ -41,12 +42,17 @@ def render_video(
     stride = max(1, round(1.0 / (fps * dt)))
     data = mujoco.MjData(model)
     try:
-        with imageio.get_writer(str(path), fps=fps) as writer:
-            for i in range(0, len(t), stride):
-                data.qpos[: robot.N_JOINTS] = q[i]
-                mujoco.mj_forward(model, data)
-                renderer.update_scene(data, camera=camera)
-                writer.append_data(renderer.render())
+        # The writer starts ffmpeg with subprocess (fork, then exec at once); JAX's at-fork
+        # hook warns that os.fork() and its threads may deadlock, which does not apply to a
+        # child that only execs. Only that warning, only here.
+        with warnings.catch_warnings():
+            warnings.filterwarnings("ignore", r"os\.fork\(\) was called", RuntimeWarning)
+            with imageio.get_writer(str(path), fps=fps) as writer:
+                for i in range(0, len(t), stride):
+                    data.qpos[: robot.N_JOINTS] = q[i]
+                    mujoco.mj_forward(model, data)
+                    renderer.update_scene(data, camera=camera)
+                    writer.append_data(renderer.render())
     except Exception as e:
         return f"rendering failed ({type(e).__name__}: {e})"
     finally:
