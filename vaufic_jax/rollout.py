@@ -34,13 +34,14 @@ from vaufic_jax.contact import ContactConfigError, SmoothContactParams, contact_
 from vaufic_jax.controller import ControllerOptions, ControllerParams, Sensed
 from vaufic_jax.controller import init as controller_init
 from vaufic_jax.controller import step as controller_step
+from vaufic_jax.errors import Error
 from vaufic_jax.policy import WipingPolicy
 from vaufic_jax.scenes import surfaces
 from vaufic_jax.vision.modes import vision_mode
 from vaufic_jax.vision.types import VisionConfigError
 
 
-class LoopConfigError(ValueError):
+class LoopConfigError(Error, ValueError):
     """The loop's configuration is inconsistent (rates, latencies, durations)."""
 
 

@@ -8,8 +8,10 @@ from collections.abc import Callable
 import jax
 from mujoco import mjx
 
+from vaufic_jax.errors import Error
 
-class ContactConfigError(ValueError):
+
+class ContactConfigError(Error, ValueError):
     """An unknown contact model, or contact parameters out of range."""
 
 

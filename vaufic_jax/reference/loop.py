@@ -49,6 +49,7 @@ from vaufic_jax.contact import CONTACT_MODELS, SmoothContactParams
 from vaufic_jax.contact import smooth as smooth_contact_model
 from vaufic_jax.contact.smooth import DEFAULT_PARAMS as DEFAULT_SMOOTH_CONTACT
 from vaufic_jax.controller import ControllerOptions, ControllerParams
+from vaufic_jax.errors import Error
 from vaufic_jax.policy import WipingPolicy
 from vaufic_jax.reference import numpy_contact
 from vaufic_jax.reference import numpy_controller as npc
@@ -62,7 +63,7 @@ VISION_MODES = ("oracle", "none")  # the modes of vision.modes.VISION_MODES impl
 DEFAULT_OPTIONS = ControllerOptions()
 
 
-class ReferenceLoopError(ValueError):
+class ReferenceLoopError(Error, ValueError):
     """The reference loop's inputs are inconsistent or ask for what it does not implement."""
 
 
