@@ -54,7 +54,7 @@ def main() -> None:
     ap.add_argument("--chunk", type=int, default=None,
                     help="envs per compiled chunk (default: auto, config.auto_chunk)")  # fmt: skip
     ap.add_argument("--vision", default="jax", choices=IN_LOOP_MODES)
-    ap.add_argument("--contact", default="mujoco", choices=sorted(CONTACT_MODELS),
+    ap.add_argument("--contact", default=batch.BatchConfig.contact, choices=sorted(CONTACT_MODELS),
                     help="pad-surface contact model of the loop (docs/contact.md)")  # fmt: skip
     ap.add_argument("--duration", type=float, default=20.0, help="s (the paper: 20)")
     ap.add_argument("--seed", type=int, default=0)

@@ -132,7 +132,7 @@ class BatchConfig:
     vision: str = "jax"
     duration_s: float = 20.0
     record_every: int = 10
-    contact: str = "mujoco"
+    contact: str = rollout.DEFAULT_CONFIG.contact
     smooth_contact: SmoothContactParams = dataclasses.field(default_factory=SmoothContactParams)
     options: ControllerOptions = dataclasses.field(default_factory=ControllerOptions)
     params: ControllerParams | None = None
