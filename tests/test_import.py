@@ -120,10 +120,10 @@ def test_float64_when_the_user_enables_x64():
         surface = experiment.family_surfaces()["paper"]
         cm = experiment.model_for(surface)
         scene = experiment.make_scene(cm, surface)
+        model = rollout.put_model(cm)
         config = rollout.LoopConfig(duration_s=0.05, vision="oracle")
         traj = jax.jit(
-            lambda pa, sc, k: rollout.rollout(pa, sc, policy, k, model=rollout.put_model(cm),
-                                              config=config)
+            lambda pa, sc, k: rollout.rollout(pa, sc, policy, k, model=model, config=config)
         )(params, scene, jax.random.PRNGKey(0))
         out["rollout"] = {k: str(v.dtype) for k, v in vars(traj).items()}
         out["finite"] = bool(np.all(np.isfinite(traj.q))) and not bool(traj.failed)

@@ -126,7 +126,8 @@ def test_truncated_backprop_cuts_the_gradient_only_between_windows(setup):
 
         f = jax.jit(jax.jacrev(window_losses, has_aux=True), static_argnums=1)
         (g_full, e_full), (g_cut, e_cut) = (f(jnp.log(500.0), c) for c in (cfg, cut))
-        assert e_full.dtype == jnp.float64
+        g_full, e_full, g_cut, e_cut = (np.asarray(a) for a in (g_full, e_full, g_cut, e_cut))
+        assert e_full.dtype == np.float64
     np.testing.assert_allclose(e_cut, e_full, rtol=1e-10)
     np.testing.assert_allclose(g_cut[0], g_full[0], rtol=1e-10)
     assert np.isfinite(g_cut[1]) and abs(g_cut[1] - g_full[1]) > 1e-3 * abs(g_full[1])
