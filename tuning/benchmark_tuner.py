@@ -38,7 +38,7 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 import jax
 import numpy as np
 
-from vaufic_jax import controller, report, tuning
+from vaufic_jax import controller, plots, report, tuning
 
 
 def _setup(n: int, duration_s: float, cfg: tuning.TunerConfig, checkpoint: bool = True):
@@ -172,7 +172,7 @@ def tuner_vs_baseline(a: argparse.Namespace) -> dict:
                "best": best, "params": tuning.params_json(es_params, cfg.names)},
         "table1_loss": grad_loss[0],
     }  # fmt: skip
-    _plot(out, a.out / "tuner_vs_baseline.png")
+    plots.plot_tuner_vs_baseline(out, a.out / "tuner_vs_baseline.png")
     return out
 
 
@@ -199,45 +199,20 @@ def gradient_quality(a: argparse.Namespace) -> dict:
     for w in (float(x) for x in a.gradient_quality.split(",")):
         cfg_w = dataclasses.replace(cfg, truncate_s=w or None)
         _, _, _, _, loss_w = _setup(a.n_train, a.duration, cfg_w)
-        vg = jax.value_and_grad(loss_w, has_aux=True)
-        per_env = jax.jit(lambda th, sc, ks: jax.lax.map(lambda sk: vg(th, *sk)[1], (sc, ks)))  # noqa: B023
-        g = per_env(theta0, scenes, keys)
+        _, _, g, norms, ok = tuning.make_env_value_and_grad(loss_w)(theta0, scenes, keys)
         G = np.stack([tuning.flatten_theta(jax.tree.map(lambda x: x[i], g))[0]  # noqa: B023
                       for i in range(len(kinds))])  # fmt: skip
-        n = np.linalg.norm(G, axis=1)
-        clip = G * np.minimum(1.0, 3.0 * np.median(n) / n)[:, None]
-        res = {"env_grad_norm": n.tolist(), "env_cos": [_cos(gi, fd) for gi in G],
-               "cos": {"direction": _cos((G / n[:, None]).mean(0), fd),
-                       "clip": _cos(clip.mean(0), fd), "mean": _cos(G.mean(0), fd)},
-               "sign_agreement_direction": float(np.mean(np.sign((G / n[:, None]).mean(0))
-                                                         == np.sign(fd)))}  # fmt: skip
+        cos = {}
+        for agg in tuning.AGGREGATES:
+            batch_g, _ = tuning.combine(g, norms, ok, agg, cfg.clip_factor)
+            cos[agg] = _cos(tuning.flatten_theta(batch_g)[0], fd)
+        direction = tuning.flatten_theta(tuning.combine(g, norms, ok, "direction")[0])[0]
+        res = {"env_grad_norm": np.asarray(norms).tolist(), "env_ok": np.asarray(ok).tolist(),
+               "env_cos": [_cos(gi, fd) for gi in G], "cos": cos,
+               "sign_agreement_direction": float(np.mean(np.sign(direction) == np.sign(fd)))}  # fmt: skip
         out["windows"]["full" if not w else f"{w:g}s"] = res
         print(f"window {w or 'full'}: " + json.dumps(res), flush=True)
     return out
-
-
-def _plot(out: dict, path: pathlib.Path) -> None:
-    from vaufic_jax.plots import plt, save_figure
-
-    g, e = out["gradient"], out["es"]
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(
-        g["rollouts"], g["loss"], "o-", color="C0", ms=3, alpha=0.5, label="adam (loss at step)"
-    )
-    ax.plot(g["rollouts"], g["best"], "-", color="C0", lw=2, label="adam (best so far)")
-    ax.plot(
-        e["rollouts"], e["loss"], ".", color="C1", ms=3, alpha=0.4, label="(1+1)-ES (evaluations)"
-    )
-    ax.plot(e["rollouts"], e["best"], "-", color="C1", lw=2, label="(1+1)-ES (best so far)")
-    ax.axhline(out["table1_loss"], color="k", ls=":", lw=1, label="Table I")
-    ax.set_xlabel(
-        f"rollouts (1 gradient step = {out['rollouts_per_gradient_step']:.1f} rollout-equivalents)"
-    )
-    ax.set_ylabel("training loss")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
-    fig.tight_layout()
-    save_figure(fig, path)
 
 
 def main() -> None:

@@ -23,7 +23,7 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 # isort: split
 import jax
 
-from vaufic_jax import controller, report, tuning
+from vaufic_jax import controller, plots, report, tuning
 
 
 def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
@@ -77,7 +77,7 @@ def main() -> None:
     t0 = time.perf_counter()
     res = tuning.tune(cfg, a.out, resume=a.resume)
     train_s = time.perf_counter() - t0
-    tuning.plot_loss(res.history, cfg.loss, a.out / "loss.png")
+    plots.plot_loss(res.history, cfg.loss, a.out / "loss.png")
 
     summary = {
         "config": cfg.to_json(),
@@ -104,7 +104,7 @@ def main() -> None:
                    "wall_s": ho[k]["wall_s"]} for k in ("table1", "tuned")},
             "tuned_minus_table1": tuning.paired(ho["table1"], ho["tuned"]),
         }  # fmt: skip
-        tuning.plot_heldout(ho, ("table1", "tuned"), a.out / "heldout.png", cfg.eval_duration_s)
+        plots.plot_heldout(ho, ("table1", "tuned"), a.out / "heldout.png", cfg.eval_duration_s)
         for k in ("force_mae_n", "motion_mae_y_mm", "alignment_mean_deg", "loss"):
             t, u = (ho[n]["summary"][k] for n in ("table1", "tuned"))
             print(f"{k:22s} table1 {t['mean']:.4g} +- {t['std']:.3g}   "

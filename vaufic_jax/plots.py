@@ -1,9 +1,12 @@
-"""Figures of the paper's experiment (Figs. 2 and 3) from a `Trajectory`, and the figure saver
-every module and script uses (matplotlib, Agg)."""
+"""Figures of the paper's experiment (Figs. 2 and 3) from a `Trajectory`, of a tuning run
+(loss per step, held-out metrics, tuner against tuner), and the figure saver every module and
+script uses (matplotlib, Agg)."""
 
 from __future__ import annotations
 
 import pathlib
+from collections.abc import Sequence
+from typing import Any
 
 import matplotlib
 
@@ -88,3 +91,95 @@ def plot_panels(traj, params: ControllerParams, path: pathlib.Path, title: str =
     if title:
         fig.suptitle(title)
     save_figure(fig, path, dpi=150)
+
+
+# ----------------------------------------------------------------------------------------------
+# Tuning (vaufic_jax.tuning)
+
+HELDOUT_METRICS = (
+    ("force_mae_n", "force MAE [N]"),
+    ("force_true_mae_n", "true force MAE [N]"),
+    ("motion_mae_x_mm", "motion MAE x [mm]"),
+    ("motion_mae_y_mm", "motion MAE y [mm]"),
+    ("motion_mae_z_mm", "motion MAE z [mm]"),
+    ("loss_path", "path velocity error [(mm/s)^2]"),
+    ("alignment_mean_deg", "alignment error [deg]"),
+    ("contact_loss_fraction", "contact loss [-]"),
+    ("tank_impedance_min_j", "min S_t,i [J]"),
+    ("loss", "loss (exact law) [-]"),
+)
+
+
+def plot_loss(history: list[dict[str, Any]], cfg: Any, path: pathlib.Path) -> None:
+    """The training loss per step (left) and each weighted term relative to step 0 (right;
+    terms below 1e-6 of the total are left out). cfg: the run's `tuning.LossConfig`."""
+    steps = [h["step"] for h in history]
+    total = np.array([h["loss"] for h in history])
+    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(10, 3.8))
+    ax.plot(steps, total, "k-o", ms=3)
+    ax.set_xlabel("step")
+    ax.set_ylabel("training loss (smooth law, batch mean)")
+    ax.grid(alpha=0.3)
+    for t in cfg.TERMS:
+        v = np.array([np.nan if h["terms"][t] is None else h["terms"][t] for h in history])
+        v = getattr(cfg, t) * v
+        if v.size and np.isfinite(v[0]) and v[0] > 1e-6 * total[0]:
+            ax2.plot(steps, v / v[0], "-o", ms=2, label=f"{t} ({v[0]:.3g} at step 0)")
+    ax2.set_xlabel("step")
+    ax2.set_ylabel("weighted term / step 0")
+    ax2.legend(fontsize=8)
+    ax2.grid(alpha=0.3)
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def plot_heldout(
+    result: dict[str, Any], names: Sequence[str], path: pathlib.Path, duration_s: float = 20.0
+) -> None:
+    """Per-environment held-out metrics of each candidate (points) with mean +- std
+    (`tuning.heldout`'s output)."""
+    n = len(HELDOUT_METRICS)
+    cols = 3
+    fig, axes = plt.subplots((n + cols - 1) // cols, cols, figsize=(10, 2.6 * ((n + 2) // 3)))
+    for ax, (key, label) in zip(axes.ravel(), HELDOUT_METRICS, strict=False):
+        for j, name in enumerate(names):
+            v = np.array([e[key] for e in result[name]["per_env"]], float)
+            ax.plot(np.full(v.shape, j) + np.linspace(-0.1, 0.1, v.size), v, "o", ms=3, alpha=0.6)
+            s = result[name]["summary"][key]
+            if s["mean"] is not None:
+                ax.errorbar(j + 0.25, s["mean"], yerr=s["std"], fmt="ks", ms=4, capsize=3)
+        ax.set_xticks(range(len(names)), names)
+        ax.set_title(label, fontsize=9)
+        ax.grid(alpha=0.3)
+    for ax in axes.ravel()[n:]:
+        ax.axis("off")
+    fig.suptitle(
+        f"held-out curvatures, exact law, {duration_s:g} s "
+        "(points: environments; square: mean +- std)"
+    )
+    fig.tight_layout()
+    save_figure(fig, path)
+
+
+def plot_tuner_vs_baseline(out: dict[str, Any], path: pathlib.Path) -> None:
+    """Training loss against rollouts: the gradient tuner and the gradient-free baseline
+    (`tuning/benchmark_tuner.py`'s result)."""
+    g, e = out["gradient"], out["es"]
+    fig, ax = plt.subplots(figsize=(7, 4))
+    ax.plot(
+        g["rollouts"], g["loss"], "o-", color="C0", ms=3, alpha=0.5, label="adam (loss at step)"
+    )
+    ax.plot(g["rollouts"], g["best"], "-", color="C0", lw=2, label="adam (best so far)")
+    ax.plot(
+        e["rollouts"], e["loss"], ".", color="C1", ms=3, alpha=0.4, label="(1+1)-ES (evaluations)"
+    )
+    ax.plot(e["rollouts"], e["best"], "-", color="C1", lw=2, label="(1+1)-ES (best so far)")
+    ax.axhline(out["table1_loss"], color="k", ls=":", lw=1, label="Table I")
+    ax.set_xlabel(
+        f"rollouts (1 gradient step = {out['rollouts_per_gradient_step']:.1f} rollout-equivalents)"
+    )
+    ax.set_ylabel("training loss")
+    ax.legend(fontsize=8)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    save_figure(fig, path)

@@ -1,0 +1,114 @@
+"""Held-out evaluation: candidate gains on unseen curvatures with the exact law.
+
+    heldout(cfg, {"table1": p0, "tuned": p1}) -> {name: evaluate(...)}, paired(before, after)
+
+Metrics per environment are `metrics.trajectory_metrics` (the batch evaluation's names,
+flattened: `motion_mae_x_mm`, ...) plus the loss terms (`loss_<term>`) and the loss.
+"""
+
+from __future__ import annotations
+
+import time
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import numpy as np
+
+from vaufic_jax import metrics, robot, rollout
+from vaufic_jax.controller import ControllerParams
+from vaufic_jax.tuning.loss import LossConfig, loss_terms, weighted
+from vaufic_jax.tuning.problem import eval_config, make_rollout_batch, scenes_from_seed
+from vaufic_jax.tuning.tuners import TunerConfig
+
+
+def _scalar_metrics(m: dict[str, Any]) -> dict[str, float]:
+    """The paper's metrics of one trajectory as flat scalars (None -> nan)."""
+    f = lambda v: float("nan") if v is None else float(v)  # noqa: E731
+    out = {
+        "force_mae_n": f(m["force_mae_n"]),
+        "force_rmse_n": f(m["force_rmse_n"]),
+        "force_true_mae_n": f(m["force_true_mae_n"]),
+        "alignment_mean_deg": f(m["alignment_error_deg"]["mean"]),
+        "alignment_max_deg": f(m["alignment_error_deg"]["max"]),
+        "contact_loss_fraction": f(m["contact_loss_fraction"]),
+        "tank_impedance_min_j": f(m["tank_impedance_j"]["min"]),
+        "tank_force_min_j": f(m["tank_force_j"]["min"]),
+        "failed": float(m["failed"]),
+    }
+    for i, ax in enumerate("xyz"):
+        out[f"motion_mae_{ax}_mm"] = f(m["motion_mae_mm"][i])
+        out[f"motion_rmse_{ax}_mm"] = f(m["motion_rmse_mm"][i])
+    return out
+
+
+def spread(values: Sequence[float]) -> dict[str, float]:
+    """mean, std, median, min, max of the finite values (and how many were finite)."""
+    v = np.asarray(values, float)
+    v = v[np.isfinite(v)]
+    if v.size == 0:
+        return {"mean": None, "std": None, "median": None, "min": None, "max": None, "n": 0}
+    return {
+        "mean": float(v.mean()),
+        "std": float(v.std()),
+        "median": float(np.median(v)),
+        "min": float(v.min()),
+        "max": float(v.max()),
+        "n": int(v.size),
+    }
+
+
+def evaluate(
+    params: ControllerParams,
+    scenes: rollout.Scene,
+    keys: jax.Array,
+    rollout_batch: Callable,
+    loss_cfg: LossConfig = LossConfig(),
+) -> dict[str, Any]:
+    """Per-environment metrics (`metrics.trajectory_metrics`, flattened) and loss terms of
+    `params` on `scenes` with a compiled `make_rollout_batch` (use `eval_config`: exact law),
+    and their spread: {"per_env": [...], "summary": {metric: spread}}."""
+    traj = rollout_batch(params, scenes, keys)
+    terms = jax.vmap(lambda t: loss_terms(t, params, loss_cfg))(traj)
+    traj = jax.tree.map(np.asarray, traj)
+    n = traj.failed.shape[0]
+    per_env = []
+    for i in range(n):
+        m = _scalar_metrics(metrics.trajectory_metrics(jax.tree.map(lambda a, i=i: a[i], traj)))
+        for k, v in terms.items():
+            m[f"loss_{k}"] = float(v[i])
+        m["loss"] = float(weighted({k: v[i] for k, v in terms.items()}, loss_cfg))
+        per_env.append(m)
+    summary = {k: spread([e[k] for e in per_env]) for k in per_env[0]}
+    return {"per_env": per_env, "summary": summary}
+
+
+def heldout(
+    cfg: TunerConfig, candidates: dict[str, ControllerParams], *, vision: str | None = None
+) -> dict[str, Any]:
+    """Each candidate on `cfg.n_heldout` held-out curvatures (seed `cfg.heldout_seed`) for
+    `cfg.eval_duration_s` with the exact law and the scene's solver iterations:
+    {name: evaluate(...)} plus the kinds and the compile / run times."""
+    scenes, keys, kinds = scenes_from_seed(cfg.heldout_seed, cfg.n_heldout)
+    model = rollout.put_model(robot.load_model())
+    fn = make_rollout_batch(model, eval_config(cfg.eval_duration_s, vision or cfg.vision))
+    t0 = time.perf_counter()
+    compiled = fn.lower(next(iter(candidates.values())), scenes, keys).compile()
+    out: dict[str, Any] = {"kinds": list(kinds), "compile_s": time.perf_counter() - t0}
+    for name, params in candidates.items():
+        t1 = time.perf_counter()
+        out[name] = evaluate(params, scenes, keys, compiled, cfg.loss)
+        out[name]["wall_s"] = time.perf_counter() - t1
+    return out
+
+
+def paired(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
+    """Per metric, the spread of after - before over the same environments (`evaluate`
+    outputs) and in how many environments it fell."""
+    out = {}
+    for k in before["per_env"][0]:
+        d = np.array(
+            [b[k] - a[k] for a, b in zip(before["per_env"], after["per_env"], strict=True)]
+        )
+        out[k] = {**spread(d), "n_lower": int(np.sum(d < 0)), "n_higher": int(np.sum(d > 0))}
+    return out

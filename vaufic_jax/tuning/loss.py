@@ -1,0 +1,179 @@
+"""The training objective: weighted terms of one environment's recorded `Trajectory`.
+
+    loss(theta, scene, key) = sum_t  w_t * term_t(rollout(to_params(theta), scene, key))
+
+Terms (per environment; `LossConfig` holds the weights):
+    force      MSE of f_ext_ee z (observer estimate, as the paper's metric) against
+               rho_frc f_d z (force_target="rho_frc", the paper's Fig. 3c) or f_d z [N^2]
+    motion     mean |p_0_ee - p_0_d|^2 [mm^2] (the paper's motion metric)
+    path       mean |v_ee - v_d|^2 in the tool plane (ee x, y) [(mm/s)^2]: v_ee the tool's
+               velocity R_0_ee(t)^T (p_0_ee(t + tau) - p_0_ee(t)) / tau, v_d the policy's
+               (x_d(t + tau) - x_d(t)) / tau, tau = `path_window` recorded samples (0.1 s at
+               the default record_every). Needed because `motion` alone is gameable: while
+               rho_align <= realign_rho the law resets p_0_d to p_0_ee, so gains that keep
+               rho_align at 0 (alpha, xi large, C_m small) make motion = 0 while the tool
+               never wipes; a (1+1)-ES found exactly that (loss 28 -> 13.6 in 97
+               evaluations, measured) before this term existed. A velocity and not a
+               position against the path anchored at t = 0, because the law re-anchors the
+               policy where the hold ends: a position error would then hold a constant
+               offset x_d(t_release) - x_d(0) that oscillates with the release time (the
+               circle), a velocity error does not. A tool that stands still scores
+               |v_d|^2 ~ (r w)^2 = 6400 (mm/s)^2.
+    alignment  mean over contact samples of 2 (1 - cos a) (180/pi)^2 ~ a^2 [deg^2], a the
+               angle between the tool z and the true normal into the surface; the contact
+               mask (true normal force > 0.5 N) is a stop-gradient weight
+    contact    after the first contact, mean sigmoid((f_min - f_true z) / width): the soft
+               fraction of time out of contact (f_min = 0.5 N, width 0.5 N) [-]
+    tank       mean relu(S_min + margin - S)^2 over both tanks [J^2]: tank depletion
+Default weights make each term ~1 at a "bad but plausible" level: force 1 per N^2 (1 N RMS),
+motion 0.01 per mm^2 (10 mm RMS), path 0.01 per (mm/s)^2 (10 mm/s RMS; standing still costs
+64), alignment 0.1 per deg^2 (~3 deg), contact 10 (10 % of the time out of contact), tank 10
+per J^2 (0.3 J below the margin).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from vaufic_jax import rollout
+from vaufic_jax.controller import ControllerParams
+from vaufic_jax.policy import WipingPolicy, paper_policy
+from vaufic_jax.tuning.params import Theta, TuningError, to_params
+
+
+@dataclasses.dataclass(frozen=True)
+class LossConfig:
+    """Weights and constants of the training objective (module docstring: the terms)."""
+
+    force: float = 1.0  # per N^2
+    motion: float = 0.01  # per mm^2
+    path: float = 0.01  # per (mm/s)^2
+    alignment: float = 0.1  # per deg^2
+    contact: float = 10.0  # per unit fraction of time out of contact
+    tank: float = 10.0  # per J^2
+    force_target: str = "rho_frc"  # "rho_frc" (the paper's metric) or "f_d"
+    contact_force_n: float = 0.5  # f_min of the contact-loss sigmoid (= rollout.CONTACT_FORCE_N)
+    contact_width_n: float = 0.5  # width of the sigmoid
+    tank_margin_j: float = 0.5  # penalty starts at S_min + margin
+    path_window: int = 10  # recorded samples over which the path velocity is taken
+
+    TERMS = ("force", "motion", "path", "alignment", "contact", "tank")
+
+    def validate(self) -> LossConfig:
+        for t in self.TERMS:
+            w = getattr(self, t)
+            if not (math.isfinite(w) and w >= 0):
+                raise TuningError(f"loss weight {t} must be finite and >= 0, got {w}")
+        if self.force_target not in ("rho_frc", "f_d"):
+            raise TuningError(f"force_target must be rho_frc or f_d, got {self.force_target!r}")
+        if not (self.contact_width_n > 0 and self.tank_margin_j >= 0):
+            raise TuningError("contact_width_n must be > 0 and tank_margin_j >= 0")
+        if self.path_window < 1:
+            raise TuningError(f"path_window must be >= 1 sample, got {self.path_window}")
+        return self
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> LossConfig:
+        known = {f.name for f in dataclasses.fields(cls)}
+        bad = set(d) - known
+        if bad:
+            raise TuningError(f"unknown loss settings {sorted(bad)}; known: {sorted(known)}")
+        types = {f.name: type(getattr(cls(), f.name)) for f in dataclasses.fields(cls)}
+        return cls(**{k: types[k](v) for k, v in d.items()}).validate()
+
+    def with_overrides(self, spec: str) -> LossConfig:
+        """`"force=1,motion=0.02"` (the command line's --weights) on top of self."""
+        d = dataclasses.asdict(self)
+        for item in filter(None, (s.strip() for s in spec.split(","))):
+            if "=" not in item:
+                raise TuningError(f"--weights entries are name=value, got {item!r}")
+            k, v = item.split("=", 1)
+            d[k.strip()] = v.strip()
+        return LossConfig.from_dict(d)
+
+
+def loss_terms(
+    traj: rollout.Trajectory,
+    params: ControllerParams,
+    cfg: LossConfig,
+    policy: WipingPolicy | None = None,
+) -> dict[str, jax.Array]:
+    """The unweighted terms (scalars) of one environment's trajectory (module docstring).
+
+    policy: the trajectory's policy (default: the paper's), for the path velocity."""
+    policy = paper_policy() if policy is None else policy
+    fz = traj.f_ext_ee[:, 2]
+    fd = traj.f_d_ee[:, 2]
+    target = traj.rho_frc * fd if cfg.force_target == "rho_frc" else fd
+    force = jnp.mean((fz - target) ** 2)
+
+    e_mm = 1e3 * (traj.p_0_ee - traj.p_0_d)
+    motion = jnp.mean(jnp.sum(e_mm**2, axis=-1))
+
+    # Path: tool velocity in the tool plane against the policy's, over `path_window` samples.
+    k = cfg.path_window
+    if traj.t_s.shape[0] <= k:
+        raise TuningError(f"path_window={k} needs more than {k} recorded samples")
+    x_d = jax.vmap(policy.motion_ee)(traj.t_s)[:, :2]  # (n, 2) ee frame
+    tau = (traj.t_s[k:] - traj.t_s[:-k])[:, None]  # (n - k, 1) [s]
+    dp_ee = jnp.einsum("nji,nj->ni", traj.R_0_ee[:-k], traj.p_0_ee[k:] - traj.p_0_ee[:-k])
+    dv_mm_s = 1e3 * (dp_ee[:, :2] - (x_d[k:] - x_d[:-k])) / tau
+    path = jnp.mean(jnp.sum(dv_mm_s**2, axis=-1))
+
+    contact = jax.lax.stop_gradient(traj.in_contact.astype(fz.dtype))
+    cos = jnp.sum(traj.R_0_ee[:, :, 2] * -traj.surface_normal_0, axis=-1)
+    a2_deg2 = 2.0 * (1.0 - cos) * (180.0 / math.pi) ** 2
+    alignment = jnp.sum(contact * a2_deg2) / jnp.maximum(jnp.sum(contact), 1.0)
+
+    after = jax.lax.cummax(contact, axis=0)
+    after = jnp.where(jnp.sum(after) > 0, after, jnp.ones_like(after))  # never touched: all
+    out = jax.nn.sigmoid((cfg.contact_force_n - traj.f_true_ee[:, 2]) / cfg.contact_width_n)
+    contact_loss = jnp.sum(after * out) / jnp.sum(after)
+
+    relu2 = lambda x: jnp.maximum(x, 0.0) ** 2  # noqa: E731
+    tank = jnp.mean(
+        relu2(params.S_ti_min_j + cfg.tank_margin_j - traj.S_ti_j)
+        + relu2(params.S_tf_min_j + cfg.tank_margin_j - traj.S_tf_j)
+    )
+    return {
+        "force": force,
+        "motion": motion,
+        "path": path,
+        "alignment": alignment,
+        "contact": contact_loss,
+        "tank": tank,
+    }
+
+
+def weighted(terms: dict[str, jax.Array], cfg: LossConfig) -> jax.Array:
+    return sum(getattr(cfg, t) * terms[t] for t in LossConfig.TERMS)
+
+
+def make_loss_fn(
+    model: Any,
+    config: rollout.LoopConfig,
+    loss_cfg: LossConfig,
+    base: ControllerParams,
+    policy: WipingPolicy | None = None,
+    rollout_fn: Callable = rollout.rollout,
+) -> Callable[[Theta, rollout.Scene, jax.Array], tuple[jax.Array, tuple]]:
+    """loss(theta, scene, key) -> (weighted loss, (terms, failed)) for ONE environment.
+
+    rollout_fn: `rollout.rollout` or a drop-in with its signature (the tests' float64 loop).
+    """
+    policy = paper_policy() if policy is None else policy
+    loss_cfg.validate()
+
+    def loss(theta, scene, key):
+        params = to_params(theta, base)
+        traj = rollout_fn(params, scene, policy, key, model=model, config=config)
+        terms = loss_terms(traj, params, loss_cfg, policy)
+        return weighted(terms, loss_cfg), (terms, traj.failed)
+
+    return loss

@@ -1,0 +1,121 @@
+"""The tuner's parameter space: log-space gains inside physical bounds, load and save.
+
+    theta (name -> log(value))  --to_params-->  ControllerParams (Table I elsewhere)
+
+`K_max_ee` (6,), `C_m`, `alpha`, `xi`, `gamma` by default; `K_p`, `K_i` (6,), `delta_c` on
+request. All are positive, so every tuner works on theta = log(value), clipped in log space
+to `BOUNDS` (physical ranges: translational stiffness 50-5000 N/m, z 1-500 N/m, rotational
+10-1000 N m/rad, ...). Outside a bound the clip's gradient is 0, so the gradient tuner
+projects theta back onto its box after every update, and CMA-ES samples in the unbounded
+log space and is scored at the projected point (the same `to_params`). `to_params` writes
+exp(theta) into a validated `make_params()` base with `.replace` inside jit. Inactive
+entries (the force PI's x, y, rotational axes are off by `force_axes_ee`) get an exactly
+zero gradient and stay at Table I.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+from collections.abc import Callable, Sequence
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from vaufic_jax import controller
+from vaufic_jax.controller import ControllerParams
+
+
+class TuningError(ValueError):
+    """Bad tuner input: unknown parameter names, bounds, loss weights or a stale checkpoint."""
+
+
+# Physical bounds (lo, hi) of the tunable parameters; the tuners see log(value).
+BOUNDS: dict[str, tuple[Any, Any]] = {
+    # translation x, y in N/m; z (the pushing axis, Table I: 10) in N/m; rotation in N m/rad
+    "K_max_ee": ([50.0, 50.0, 1.0, 10.0, 10.0, 10.0], [5000.0, 5000.0, 500.0, 1e3, 1e3, 1e3]),
+    "C_m": (0.1, 10.0),  # alignment margin [-]
+    "alpha": (1e-3, 100.0),  # tactile signal strength [1/(N m)]
+    "xi": (1e-3, 100.0),  # vision angle signal strength [1/rad]
+    "gamma": (1e-3, 100.0),  # curvature signal strength [-]
+    "K_p": (1e-2, 10.0),  # force P gain [-]
+    "K_i": (1e-2, 10.0),  # force I gain [1/s]
+    "delta_c": (5e-3, 0.2),  # contact-loss margin [m]
+}
+DEFAULT_NAMES = ("K_max_ee", "C_m", "alpha", "xi", "gamma")
+FORCE_NAMES = ("K_p", "K_i", "delta_c")
+
+Theta = dict[str, jax.Array]  # name -> log(value), shape () or (6,)
+
+
+def check_names(names: Sequence[str]) -> tuple[str, ...]:
+    names = tuple(names)
+    bad = [n for n in names if n not in BOUNDS]
+    if bad or not names or len(set(names)) != len(names):
+        raise TuningError(f"tunable names must be distinct, from {sorted(BOUNDS)}; got {names}")
+    return names
+
+
+def log_bounds(names: Sequence[str]) -> tuple[Theta, Theta]:
+    """(log lo, log hi) per name, float32."""
+    lo = {n: jnp.log(jnp.asarray(BOUNDS[n][0], jnp.float32)) for n in names}
+    hi = {n: jnp.log(jnp.asarray(BOUNDS[n][1], jnp.float32)) for n in names}
+    return lo, hi
+
+
+def project(theta: Theta) -> Theta:
+    """theta clipped onto its log-space box (jittable)."""
+    lo, hi = log_bounds(tuple(theta))
+    return {n: jnp.clip(v, lo[n], hi[n]) for n, v in theta.items()}
+
+
+def from_params(params: ControllerParams, names: Sequence[str] = DEFAULT_NAMES) -> Theta:
+    """theta = log of `params`' values of `names`; raises TuningError outside BOUNDS."""
+    names = check_names(names)
+    theta = {}
+    for n in names:
+        v = np.asarray(getattr(params, n), np.float32)
+        lo, hi = (np.broadcast_to(np.asarray(b, np.float32), v.shape) for b in BOUNDS[n])
+        if np.any(v < lo * (1 - 1e-6)) or np.any(v > hi * (1 + 1e-6)):
+            raise TuningError(f"{n}={v} is outside the tuner's bounds [{lo}, {hi}]")
+        theta[n] = jnp.log(jnp.asarray(v))
+    return theta
+
+
+def to_params(theta: Theta, base: ControllerParams) -> ControllerParams:
+    """The physical parameters: exp of theta clipped to BOUNDS, written into `base` (a
+    validated `make_params()`), so every theta gives a physical controller. Jittable."""
+    return base.replace(**{n: jnp.exp(v) for n, v in project(theta).items()})
+
+
+def params_json(params: ControllerParams, names: Sequence[str]) -> dict[str, Any]:
+    return {n: np.asarray(getattr(params, n)).tolist() for n in names}
+
+
+def load_params(path: str | pathlib.Path) -> ControllerParams:
+    """Table I with the tuned values of a run: its `summary.json` ("tuned") or a
+    checkpoint's `params.json` ("params"); validated by `make_params`."""
+    doc = json.loads(pathlib.Path(path).read_text())
+    values = doc.get("tuned", doc.get("params"))
+    if not isinstance(values, dict):
+        raise TuningError(f"{path} has neither 'tuned' (summary.json) nor 'params' (checkpoint)")
+    return controller.make_params(**values)
+
+
+def flatten_theta(theta: Theta) -> tuple[np.ndarray, Callable[[np.ndarray], Theta]]:
+    """(flat float64 vector, unflatten) of theta (name order kept)."""
+    names = list(theta)
+    shapes = [np.shape(theta[n]) for n in names]
+    sizes = [int(np.prod(s)) for s in shapes]
+    flat = np.concatenate([np.asarray(theta[n], float).ravel() for n in names])
+
+    def unflatten(v: np.ndarray) -> Theta:
+        out, i = {}, 0
+        for n, s, k in zip(names, shapes, sizes, strict=True):
+            out[n] = jnp.asarray(np.reshape(v[i : i + k], s), jnp.float32)
+            i += k
+        return out
+
+    return flat, unflatten

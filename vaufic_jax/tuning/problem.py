@@ -1,0 +1,105 @@
+"""What the tuner rolls out: sampled training / held-out scenes and the loop configurations.
+
+- Law: the smooth surrogate (`Smoothing(enabled=True, temperature)`) during training; the
+  exact law for every evaluation. Physics: `solver_iterations=1` during training (MJX's
+  solver iterates in a `while_loop`, which reverse mode cannot go through); the scene's
+  normal iterations for evaluation.
+- Horizon: 12 s of simulated time per training rollout by default (`TunerConfig`), 20 s for
+  evaluation. With Table I's rho_align(0) = 0 and rho_min = 0.001, rho_align rises
+  logistically and the tool does not wipe for the first ~5 s: on two training curvatures
+  (20 s, Table I, measured) the mean rho_align is 0.04 over 2-5 s, 0.48 over 5-8 s and 1.00
+  after 8 s, and the path error is 6500 (mm/s)^2 over 2-5 s (a tool standing still scores
+  ~6400), 4200 over 5-8 s and 780 after 8 s. A 5 s horizon therefore sees only the ramp,
+  where standing still is as good as wiping and the gains barely matter; 12 s holds the
+  contact transient, the ramp and 4 s of wiping at full stiffness.
+- Memory: `LoopConfig(checkpoint=True)`, a `jax.checkpoint` around every 1 kHz step, so
+  reverse mode stores one loop carry per step and recomputes the step's intermediates.
+- Batch: `lax.map` over environments (a scan), not `vmap`, because the loop's vision capture
+  is a `lax.cond` on the step index, which vmap turns into a select that casts a depth frame
+  every step (~45x slower, measured); unbatched, the cond stays a branch.
+- Vision: "jax" (depth frames cast against the height field and the JAX PCA pipeline) by
+  default, so gamma sees the estimated local curvature l_s; "oracle" gives l_s = 0 and
+  hence no gradient for gamma. No frame is released before 300 ms (the latency).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+
+from vaufic_jax import experiment, robot, rollout
+from vaufic_jax.controller import ControllerOptions, Smoothing
+from vaufic_jax.policy import paper_policy
+from vaufic_jax.scenes import sample_surfaces, unstack
+from vaufic_jax.tuning.params import TuningError
+
+
+def scenes_from_seed(
+    seed: int, n: int, start: experiment.StartPose | None = None
+) -> tuple[rollout.Scene, jax.Array, tuple[str, ...]]:
+    """n scenes on sampled curvatures (`sample_surfaces(PRNGKey(seed))`, the first n whose
+    start pose is reachable), stacked; their noise keys (n, 2); their kinds."""
+    if n < 1:
+        raise TuningError(f"need at least one scene, got n={n}")
+    start = experiment.StartPose() if start is None else start
+    surfs, kinds = sample_surfaces(jax.random.PRNGKey(seed), 3 * n + 4, return_kinds=True)
+    scenes, names = [], []
+    for s, kind in zip(unstack(surfs), kinds, strict=True):
+        try:
+            scenes.append(experiment.make_scene(experiment.model_for(s), s, start))
+        except robot.UnreachableError:
+            continue
+        names.append(kind)
+        if len(scenes) == n:
+            break
+    if len(scenes) < n:
+        raise TuningError(f"only {len(scenes)} of {3 * n + 4} sampled surfaces are reachable")
+    batch = jax.tree.map(lambda *a: jnp.stack(a), *scenes)
+    keys = jax.random.split(jax.random.PRNGKey(seed + 10_000), n)
+    return batch, keys, tuple(names)
+
+
+def train_config(
+    duration_s: float,
+    temperature: float,
+    vision: str = "jax",
+    checkpoint: bool = True,
+    truncate_s: float | None = None,
+) -> rollout.LoopConfig:
+    """Loop configuration of a training rollout: smooth law, checkpointed steps, backprop
+    truncated every `truncate_s` (None: the full horizon)."""
+    opts = ControllerOptions(smoothing=Smoothing(enabled=True, temperature=temperature))
+    config = rollout.LoopConfig(
+        duration_s=duration_s, vision=vision, checkpoint=checkpoint, options=opts
+    )
+    if truncate_s is not None:
+        steps = round(truncate_s / config.dt_s)
+        config = config.replace(truncate_steps=steps - steps % config.record_every)
+    return config.validate()
+
+
+def train_model() -> Any:
+    """MJX model for reverse mode: one solver iteration (the solver's while_loop)."""
+    return rollout.put_model(robot.load_model(solver_iterations=1))
+
+
+def eval_config(duration_s: float = 20.0, vision: str = "jax") -> rollout.LoopConfig:
+    """The exact law (default options) for evaluation."""
+    return rollout.LoopConfig(duration_s=duration_s, vision=vision).validate()
+
+
+def make_rollout_batch(model: Any, config: rollout.LoopConfig, policy=None) -> Callable:
+    """Jitted f(params, scenes, keys) -> batched Trajectory (lax.map over environments)."""
+    policy = paper_policy() if policy is None else policy
+
+    @jax.jit
+    def f(params, scenes, keys):
+        return jax.lax.map(
+            lambda sk: rollout.rollout(params, sk[0], policy, sk[1], model=model, config=config),
+            (scenes, keys),
+        )
+
+    return f
