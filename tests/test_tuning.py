@@ -315,16 +315,77 @@ def test_tune_resume_continues_optimizer_state(tmp_path: pathlib.Path):
         _fake_tune(tmp_path / "b", 8, resume=True, lr=0.2)
 
 
-def test_one_plus_one_es_on_a_quadratic():
-    x_star = np.array([0.3, -0.2, 0.1])
-    f = lambda x: float(np.sum((x - x_star) ** 2))  # noqa: E731
-    lo, hi = -np.ones(3), np.ones(3)
-    x, fx, best = tuning.one_plus_one_es(f, np.full(3, 0.9), lo, hi, 200, sigma0=0.3, seed=SEED)
-    assert len(best) == 200 and np.all(np.diff(best) <= 0)
-    assert fx < 1e-3 * f(np.full(3, 0.9))
-    # a box that excludes the optimum: the answer is on the box
-    x, _, _ = tuning.one_plus_one_es(f, np.zeros(3), lo, np.full(3, 0.05), 200, seed=SEED)
-    assert np.all(x <= 0.05) and x[0] > 0.04
+THETA0 = tuning.from_params(controller.make_params(), tuning.DEFAULT_NAMES)  # Table I
+
+
+def _quadratic_loss(theta, scene, key):
+    """theta's squared distance to Table I + shift (scene = (shift (), bad ())); the mean
+    over the scenes' shifts 0.2, 0.4 is 10 (d - 0.3)^2 + 0.1 per entry offset d from
+    Table I: minimal (0.1) at Table I + 0.3, inside the box."""
+    shift, bad = scene
+    val = sum(jnp.sum((theta[n] - THETA0[n] - shift) ** 2) for n in theta)
+    return val, ({t: val for t in tuning.LossConfig.TERMS}, bad > 0.5)
+
+
+CMA_DATA = ((jnp.array([0.2, 0.4]), jnp.zeros(2)), jnp.zeros((2, 2), jnp.uint32))
+
+
+def _cma_tune(tmp_path, steps, resume=False, seed=SEED):
+    cfg = tuning.TunerConfig(method="cmaes", steps=steps, n_train=2, seed=seed)
+    f = tuning.make_population_value(_quadratic_loss)
+    return tuning.tune(
+        cfg, tmp_path, resume=resume, progress=False, population_value=f, data=CMA_DATA
+    )
+
+
+CMA_GENERATIONS = 120  # 10 dims, population 10: ~1e-5 of the start's loss by then (seed 0)
+
+
+def test_cmaes_converges_on_a_quadratic_through_the_tuner(tmp_path: pathlib.Path):
+    res = _cma_tune(tmp_path, CMA_GENERATIONS)
+    excess = np.array([h["loss"] for h in res.history]) - 0.1  # above the minimum
+    start = 10 * 0.3**2  # Table I is 0.3 (log) from the optimum in each of the 10 entries
+    assert len(res.history) == CMA_GENERATIONS and res.history[0]["n_ok"] == 2
+    assert excess[-1] < 1e-3 * start
+    assert res.history[-1]["rollouts"] == CMA_GENERATIONS * 10 * 2  # default population 10
+    theta0 = tuning.from_params(controller.make_params(), tuning.DEFAULT_NAMES)
+    for n in res.theta:  # the search mean, at the optimum
+        np.testing.assert_allclose(res.theta[n], theta0[n] + 0.3, atol=0.02)
+    best = tuning.from_params(res.best_params, tuning.DEFAULT_NAMES)
+    assert sum(float(jnp.sum((best[n] - theta0[n] - 0.3) ** 2)) for n in best) == (
+        pytest.approx(excess.min(), rel=1e-2, abs=1e-6)
+    )
+
+
+def test_cmaes_resume_reproduces_the_uninterrupted_run(tmp_path: pathlib.Path):
+    straight = _cma_tune(tmp_path / "a", 8)
+    _cma_tune(tmp_path / "b", 3)
+    resumed = _cma_tune(tmp_path / "b", 8, resume=True)
+    assert resumed.resumed_from == 3
+    assert [h["pop_loss"] for h in resumed.history] == [h["pop_loss"] for h in straight.history]
+    for n in straight.theta:
+        np.testing.assert_array_equal(resumed.theta[n], straight.theta[n])
+    other = _cma_tune(tmp_path / "c", 3, seed=SEED + 1)  # the seed matters
+    assert other.history[0]["pop_loss"] != straight.history[0]["pop_loss"]
+
+
+def test_cmaes_failed_candidate_is_ranked_last_not_averaged():
+    f = tuning.make_population_value(_quadratic_loss)
+    theta0 = tuning.from_params(controller.make_params(), tuning.DEFAULT_NAMES)
+    thetas = jax.tree.map(lambda v: jnp.stack([v, v + 1.0]), theta0)
+    bad = ((jnp.array([0.0, 0.0]), jnp.array([0.0, 1.0])), CMA_DATA[1])  # 2nd scene fails
+    loss, info = f(thetas, *bad)
+    assert np.all(np.isnan(loss))  # every candidate has a failed scene
+    loss, info = f(thetas, *CMA_DATA)
+    np.testing.assert_allclose(loss, [10 * 0.1, 10 * 0.5], rtol=1e-5)  # mean of (d - s)^2
+    assert info["loss"].shape == (2, 2) and bool(np.all(info["ok"]))
+
+
+def test_cmaes_penalises_candidates_outside_the_box():
+    theta = tuning.from_params(controller.make_params(), ("C_m",))
+    lo, hi = tuning.log_bounds(("C_m",))
+    thetas = {"C_m": jnp.stack([theta["C_m"], hi["C_m"] + 0.5, lo["C_m"] - 2.0])}
+    np.testing.assert_allclose(tuning.cmaes.bound_violation(thetas), [0.0, 0.25, 4.0], rtol=1e-5)
 
 
 def test_flatten_theta_round_trip():
@@ -420,3 +481,22 @@ def test_tuner_float32_gradient_matches_float64(grad_setup, grad_x64):
         g64 = float(grad64[n] if i is None else grad64[n][i])
         assert abs(g32 - g64) <= F32_VS_F64_RTOL * abs(g64), f"{n}[{i}]: f32 {g32} vs f64 {g64}"
     assert math.isfinite(float(jnp.sum(grad["K_max_ee"])))
+
+
+@pytest.mark.slow
+def test_cmaes_real_loop_end_to_end(tmp_path: pathlib.Path):
+    """Two generations of 4 candidates x 2 curvatures x 0.2 s through the training loop, in
+    one vmapped call per generation (the compile is most of the ~1 min)."""
+    cfg = tuning.TunerConfig(
+        method="cmaes", steps=2, n_train=2, duration_s=0.2, vision="oracle", population=4
+    )
+    res = tuning.tune(cfg, tmp_path, progress=False)
+    assert [h["step"] for h in res.history] == [0, 1]
+    for h in res.history:
+        assert len(h["pop_loss"]) == 4 and h["pop_n_ok"] == [2, 2, 2, 2]
+        assert np.all(np.isfinite(h["pop_loss"])) and h["loss"] == min(h["pop_loss"])
+    assert res.history[-1]["rollouts"] == 2 * 4 * 2
+    assert len(set(res.history[0]["pop_loss"])) == 4  # the candidates differ
+    doc = json.loads((tmp_path / "checkpoint" / "params.json").read_text())
+    assert doc["step"] == 2 and doc["config"]["method"] == "cmaes"
+    tuning.from_params(res.best_params, cfg.names)  # inside the box

@@ -1,22 +1,27 @@
-"""Gradient tuner (adam through the MJX loop) vs a gradient-free (1+1)-ES at equal rollouts,
-and the cost of one gradient of the full 20 s experiment.
+"""Gradient tuner (adam through the MJX loop) vs CMA-ES (evosax, the population vmapped
+through the loop) at equal rollouts, and the cost of one gradient of the full experiment.
 
-    python tuning/benchmark_tuner.py --out DIR                 # DIR/tuner_vs_baseline.{png,json}
+    python tuning/benchmark_tuner.py --out DIR                 # DIR/tuner_vs_cmaes.{png,json}
     python tuning/benchmark_tuner.py --out DIR --measure-cost  # DIR/cost.json as well
     python tuning/benchmark_tuner.py --out DIR --cost-only --gradient-quality 0,3
 
-Counting: one rollout = one environment simulated over the training horizon. An ES
-evaluation costs n_train rollouts. A gradient step (forward + backward of every
-environment) costs n_train x r rollout-equivalents, r = (time of value_and_grad) / (time of
-the forward loss) measured in this run on the same batch and compiled functions. Both
-methods optimise the same training objective (smooth law, 1 solver iteration) and start at
-Table I; the ES gets the budget the gradient steps used.
+Counting: one rollout = one environment simulated over the training horizon. A CMA-ES
+generation costs population x n_train rollouts. A gradient step (forward + backward of
+every environment) costs n_train x r rollout-equivalents, r = (time of value_and_grad) /
+(time of the forward loss) measured in this run on the same batch and compiled functions.
+Both methods optimise the same training objective (smooth law, 1 solver iteration) on the
+same curvatures, start at Table I and get the same --budget of rollouts; each runs --seeds
+times (the first-order gradient is deterministic: adam runs once). The report gives the
+rollouts each needs to reach CMA-ES's final loss (mean over its seeds), and wall-clock
+curves (CMA-ES's vmapped population is cheaper per rollout than the lax.map forward).
 
---gradient-quality W,W,..: at Table I on the training batch, the cosine between the
-tuner's gradient (per aggregate, backprop truncated every W s, 0 = the full horizon) and
-the slope the loss shows over a large step, central differences of +-h (--fd-step, 0.1 in
-log space, ~10 %) per parameter: what an optimiser would want to follow through chaotic
-contact, where the local gradient and the finite-scale slope differ. DIR/gradient_quality.json.
+--gradient-quality NAME,NAME,..: at Table I on the training batch, the cosine between each
+gradient estimator's batch gradient (per aggregate; `truncated` cuts the backward pass every
+--truncate s, default 3; the sampled estimators use --samples K and --sigma) and the slope
+the loss shows over a large step, central differences of +-h (--fd-step, 0.1 in log space,
+~10 %) per parameter: what an optimiser would want to follow through chaotic contact, where
+the local gradient and the finite-scale slope differ; and each estimator's time against the
+forward loss. DIR/gradient_quality.json.
 
 --measure-cost: time and RSS high-water of one value_and_grad of the full 20 s experiment
 on --cost-n (8) curvatures vs the forward loss of the same batch, each in a subprocess
@@ -26,6 +31,7 @@ on --cost-n (8) curvatures vs the forward loss of the same batch, each in a subp
 import argparse
 import dataclasses
 import json
+import os
 import pathlib
 import resource
 import subprocess
@@ -108,71 +114,94 @@ def measure_cost(n: int, duration_s: float, extra: list[str]) -> dict:
     return out
 
 
-def tuner_vs_baseline(a: argparse.Namespace) -> dict:
+def _curve(history: list[dict], rollouts_per_entry: float) -> dict:
+    """Loss, best-so-far, cumulative rollouts and wall-clock of one run's history."""
+    loss = [h["loss"] for h in history]
+    return {
+        "loss": loss,
+        "best": np.fmin.accumulate(np.asarray(loss, float)).tolist(),
+        "rollouts": [(k + 1) * rollouts_per_entry for k in range(len(loss))],
+        "wall_s": np.cumsum([h["wall_s"] for h in history]).tolist(),
+    }
+
+
+def _reach(curve: dict, target: float) -> float | None:
+    """Rollouts after which the run's best-so-far is at or below target (None: never)."""
+    hit = [x for x, b in zip(curve["rollouts"], curve["best"], strict=True) if b <= target]
+    return hit[0] if hit else None
+
+
+def tuner_vs_cmaes(a: argparse.Namespace) -> dict:
+    """adam (gradients) and CMA-ES on the same training objective, curvatures, horizon and
+    rollout budget, `--seeds` seeds each (a deterministic gradient estimator runs once)."""
+    est = tuning.EstimatorConfig(name=a.estimator, samples=a.samples, sigma=a.sigma)
     cfg = tuning.TunerConfig(
-        n_train=a.n_train, duration_s=a.duration, steps=a.grad_steps, truncate_s=a.truncate or None
-    ).validate()
-    scenes, keys, kinds, base, loss = _setup(a.n_train, a.duration, cfg)
+        n_train=a.n_train, duration_s=a.duration, vision=a.vision, estimator=est.validate(),
+        truncate_s=(a.truncate or None) if a.estimator == "truncated" else None,
+    ).validate()  # fmt: skip
+    scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, a.n_train)
+    base = controller.make_params()
+    loss = tuning.training_loss(cfg, base)
     theta0 = tuning.from_params(base, cfg.names)
+    key0 = jax.random.PRNGKey(0)
+    n_dims = tuning.flatten_theta(theta0)[0].size
+    pop_size = cfg.population_size(n_dims) if not a.population else a.population
+    forward = tuning.training_loss(dataclasses.replace(cfg, truncate_s=None), base)
     t0 = time.perf_counter()
-    value = tuning.make_value(loss).lower(theta0, scenes, keys).compile()
+    value = tuning.make_value(forward).lower(theta0, scenes, keys).compile()
     t1 = time.perf_counter()
     vg = (
-        tuning.make_value_and_grad(loss, cfg.clip_factor, cfg.aggregate)
-        .lower(theta0, scenes, keys)
+        tuning.make_value_and_grad(loss, cfg.clip_factor, cfg.aggregate, est)
+        .lower(theta0, scenes, keys, key0)
         .compile()
     )
     t2 = time.perf_counter()
-    _, t_fwd = _timed(value, theta0, scenes, keys)
-    _, t_fwd2 = _timed(value, theta0, scenes, keys)
-    _, t_grad = _timed(vg, theta0, scenes, keys)
-    ratio = t_grad / min(t_fwd, t_fwd2)
-    print(f"forward {min(t_fwd, t_fwd2):.1f} s, gradient {t_grad:.1f} s: ratio {ratio:.2f}")
-
-    res = tuning.tune(cfg, a.out / "grad_run", value_and_grad=vg, data=(scenes, keys))
-    grad_loss = [h["loss"] for h in res.history]
-    final_grad, _ = _timed(value, res.theta, scenes, keys)
-    grad_x = [(k + 1) * ratio * a.n_train for k in range(len(grad_loss))]
-    grad_x.append(grad_x[-1] + a.n_train)  # the final forward evaluation
-    grad_loss.append(float(final_grad[0]))
-
-    flat0, unflatten = tuning.flatten_theta(theta0)
-    names = list(theta0)
-    lo, hi = tuning.log_bounds(names)
-    lo_f, _ = tuning.flatten_theta(lo)
-    hi_f, _ = tuning.flatten_theta(hi)
-    n_evals = max(2, round(len(res.history) * ratio) + 1)  # the same budget, in rollouts
-    from tqdm import tqdm
-
-    bar = tqdm(total=n_evals, desc="(1+1)-ES", unit="eval")
-    raw = []
-
-    def f(x):
-        v = float(value(unflatten(x), scenes, keys)[0])
-        raw.append(v)
-        bar.update(1)
-        return v if np.isfinite(v) else np.inf
-
+    thetas = jax.tree.map(lambda v: jax.numpy.stack([v] * pop_size), theta0)
+    pop = tuning.make_population_value(forward).lower(thetas, scenes, keys).compile()
     t3 = time.perf_counter()
-    x_es, _, best = tuning.one_plus_one_es(f, flat0, lo_f, hi_f, n_evals, seed=a.seed)
-    es_wall = time.perf_counter() - t3
-    bar.close()
-    es_params = tuning.to_params(unflatten(x_es), base)
+    t_fwd = min(_timed(value, theta0, scenes, keys)[1] for _ in range(2))
+    t_grad = _timed(vg, theta0, scenes, keys, key0)[1]
+    t_pop = _timed(pop, thetas, scenes, keys)[1]
+    ratio = t_grad / t_fwd
+    print(f"forward {t_fwd:.1f} s ({a.n_train} envs, lax.map), gradient {t_grad:.1f} s "
+          f"(ratio {ratio:.2f}), CMA-ES generation {t_pop:.1f} s ({pop_size} x {a.n_train}, "
+          "vmap)", flush=True)  # fmt: skip
+    steps = max(1, int(a.budget // (ratio * a.n_train)))
+    gens = max(1, int(a.budget // (pop_size * a.n_train)))
+    data = (scenes, keys)
+    runs = {"adam": [], "cmaes": []}
+    for seed in range(a.seeds):  # a deterministic estimator runs once
+        if seed and a.estimator not in tuning.gradients.SAMPLED:
+            break
+        c = dataclasses.replace(cfg, steps=steps, seed=seed)
+        res = tuning.tune(c, a.out / f"adam_seed{seed}", value_and_grad=vg, data=data)
+        runs["adam"].append({"seed": seed, **_curve(res.history, ratio * a.n_train),
+                             "params": tuning.params_json(res.best_params, cfg.names)})  # fmt: skip
+    for seed in range(a.seeds):
+        c = dataclasses.replace(cfg, method="cmaes", steps=gens, seed=seed, population=pop_size)
+        res = tuning.tune(c, a.out / f"cmaes_seed{seed}", population_value=pop, data=data)
+        runs["cmaes"].append({"seed": seed, **_curve(res.history, pop_size * a.n_train),
+                              "params": tuning.params_json(res.best_params, cfg.names)})  # fmt: skip
+    cma_final = float(np.mean([r["best"][-1] for r in runs["cmaes"]]))
+    reach = {m: [_reach(r, cma_final) for r in rs] for m, rs in runs.items()}
+    adam_reach = [x for x in reach["adam"] if x is not None]
+    cma_reach = [x for x in reach["cmaes"] if x is not None]
     out = {
         "config": cfg.to_json(), "kinds": list(kinds), "machine": report.machine(),
-        "compile_s": {"forward": t1 - t0, "value_and_grad": t2 - t1},
-        "time_s": {"forward": min(t_fwd, t_fwd2), "value_and_grad": t_grad,
-                   "grad_run": sum(h["wall_s"] for h in res.history), "es_run": es_wall},
+        "budget_rollouts": a.budget, "adam_steps": steps, "cmaes_generations": gens,
+        "cmaes_population": pop_size,
+        "compile_s": {"forward": t1 - t0, "value_and_grad": t2 - t1, "population": t3 - t2},
+        "time_s": {"forward": t_fwd, "value_and_grad": t_grad, "population": t_pop},
         "rollouts_per_gradient_step": ratio * a.n_train, "grad_over_forward_time": ratio,
-        "gradient": {"rollouts": grad_x, "loss": grad_loss,
-                     "best": np.minimum.accumulate(grad_loss).tolist(),
-                     "params": tuning.params_json(res.params, cfg.names),
-                     "env_grad_norm": [h["env_grad_norm"] for h in res.history]},
-        "es": {"rollouts": [(i + 1) * a.n_train for i in range(n_evals)], "loss": raw,
-               "best": best, "params": tuning.params_json(es_params, cfg.names)},
-        "table1_loss": grad_loss[0],
+        "table1_loss": float(value(theta0, scenes, keys)[0]),
+        "runs": runs,
+        "cmaes_final_best_mean": cma_final,
+        "rollouts_to_reach_cmaes_final": reach,
+        "adam_over_cmaes_rollouts": (np.mean(adam_reach) / np.mean(cma_reach))
+        if adam_reach and cma_reach else None,
+        "goal": "adam reaches the CMA-ES final loss with at most 1/5 of its rollouts",
     }  # fmt: skip
-    plots.plot_tuner_vs_baseline(out, a.out / "tuner_vs_baseline.png")
+    plots.plot_tuner_comparison(out, a.out / "tuner_vs_cmaes.png")
     return out
 
 
@@ -181,11 +210,13 @@ def _cos(a: np.ndarray, b: np.ndarray) -> float:
 
 
 def gradient_quality(a: argparse.Namespace) -> dict:
-    cfg = tuning.TunerConfig(n_train=a.n_train, duration_s=a.duration).validate()
+    """Each estimator's batch gradient at Table I against the loss's finite-scale slope."""
+    cfg = tuning.TunerConfig(n_train=a.n_train, duration_s=a.duration, vision=a.vision).validate()
     scenes, keys, kinds, base, loss = _setup(a.n_train, a.duration, cfg)
     theta0 = tuning.from_params(base, cfg.names)
     flat0, unflatten = tuning.flatten_theta(theta0)
-    value = jax.jit(tuning.make_value(loss))
+    value = tuning.make_value(loss).lower(theta0, scenes, keys).compile()
+    t_fwd = min(_timed(value, theta0, scenes, keys)[1] for _ in range(2))
     f = lambda x: float(value(unflatten(x), scenes, keys)[0])  # noqa: E731
     h, fd = a.fd_step, []
     for i in range(flat0.size):
@@ -195,11 +226,18 @@ def gradient_quality(a: argparse.Namespace) -> dict:
         print(f"slope {i}: {fd[-1]:.4g}", flush=True)
     fd = np.asarray(fd)
     out = {"config": cfg.to_json(), "kinds": list(kinds), "machine": report.machine(),
-           "fd_step_log": h, "slope": fd.tolist(), "windows": {}}  # fmt: skip
-    for w in (float(x) for x in a.gradient_quality.split(",")):
-        cfg_w = dataclasses.replace(cfg, truncate_s=w or None)
-        _, _, _, _, loss_w = _setup(a.n_train, a.duration, cfg_w)
-        _, _, g, norms, ok = tuning.make_env_value_and_grad(loss_w)(theta0, scenes, keys)
+           "load_average_before": list(os.getloadavg()), "fd_step_log": h,
+           "slope": fd.tolist(), "forward_s": t_fwd, "estimators": {}}  # fmt: skip
+    key = jax.random.PRNGKey(a.seed)
+    for name in a.gradient_quality.split(","):
+        est = tuning.EstimatorConfig(name=name, samples=a.samples, sigma=a.sigma).validate()
+        window = (a.truncate or None) if name == "truncated" else None
+        c = dataclasses.replace(cfg, estimator=est, truncate_s=window)
+        per_env = tuning.make_env_value_and_grad(tuning.training_loss(c, base), est)
+        t0 = time.perf_counter()
+        per_env = per_env.lower(theta0, scenes, keys, key).compile()
+        compile_s = time.perf_counter() - t0
+        (vals, _, g, norms, ok, info), run_s = _timed(per_env, theta0, scenes, keys, key)
         G = np.stack([tuning.flatten_theta(jax.tree.map(lambda x: x[i], g))[0]  # noqa: B023
                       for i in range(len(kinds))])  # fmt: skip
         cos = {}
@@ -207,11 +245,16 @@ def gradient_quality(a: argparse.Namespace) -> dict:
             batch_g, _ = tuning.combine(g, norms, ok, agg, cfg.clip_factor)
             cos[agg] = _cos(tuning.flatten_theta(batch_g)[0], fd)
         direction = tuning.flatten_theta(tuning.combine(g, norms, ok, "direction")[0])[0]
-        res = {"env_grad_norm": np.asarray(norms).tolist(), "env_ok": np.asarray(ok).tolist(),
+        res = {"window_s": c.backprop_window_s, "samples": est.samples, "sigma": est.sigma,
+               "compile_s": compile_s, "run_s": run_s, "over_forward_time": run_s / t_fwd,
+               "env_loss": np.asarray(vals).tolist(), "env_ok": np.asarray(ok).tolist(),
+               "env_grad_norm": np.asarray(norms).tolist(),
                "env_cos": [_cos(gi, fd) for gi in G], "cos": cos,
-               "sign_agreement_direction": float(np.mean(np.sign(direction) == np.sign(fd)))}  # fmt: skip
-        out["windows"]["full" if not w else f"{w:g}s"] = res
-        print(f"window {w or 'full'}: " + json.dumps(res), flush=True)
+               "sign_agreement_direction": float(np.mean(np.sign(direction) == np.sign(fd))),
+               "info": {k: np.asarray(v).tolist() for k, v in info.items()}}  # fmt: skip
+        out["estimators"][name] = res
+        print(f"{name}: " + json.dumps(res), flush=True)
+    out["load_average_after"] = list(os.getloadavg())
     return out
 
 
@@ -221,17 +264,33 @@ def main() -> None:
     d = tuning.TunerConfig()
     ap.add_argument("--n-train", type=int, default=d.n_train)
     ap.add_argument("--duration", type=float, default=d.duration_s, help="s per training rollout")
-    ap.add_argument("--grad-steps", type=int, default=6)
+    ap.add_argument(
+        "--budget",
+        type=float,
+        default=600.0,
+        help="rollouts per run (1 gradient step = n_train x the measured ratio)",
+    )
+    ap.add_argument("--seeds", type=int, default=3, help="runs per method")
+    ap.add_argument("--estimator", default="first_order", choices=tuning.ESTIMATORS,
+                    help="adam's gradient estimator in the comparison")  # fmt: skip
+    ap.add_argument("--vision", default=d.vision, choices=["jax", "oracle", "none"])
+    ap.add_argument("--population", type=int, default=0, help="CMA-ES (0: 4 + 3 ln n)")
     ap.add_argument("--truncate", type=float, default=d.truncate_s,
                     help="truncated backprop window, s (0: full horizon)")  # fmt: skip
-    ap.add_argument("--seed", type=int, default=0, help="ES seed")
     ap.add_argument("--measure-cost", action="store_true")
     ap.add_argument("--cost-only", action="store_true", help="skip the tuner comparison")
     ap.add_argument("--cost-n", type=int, default=8)
     ap.add_argument("--cost-duration", type=float, default=20.0)
     ap.add_argument("--cost-checkpoint", type=int, default=1)
     ap.add_argument("--cost-extra", nargs="*", default=[], help='e.g. "grad:2:0" "grad:2:1"')
-    ap.add_argument("--gradient-quality", default="", help="windows [s], 0 = full: 0,3")
+    ap.add_argument(
+        "--gradient-quality",
+        default="",
+        help="estimators, e.g. first_order,truncated,randomized_smoothing,alpha_order",
+    )
+    ap.add_argument("--samples", type=int, default=4, help="K of the sampled estimators")
+    ap.add_argument("--sigma", type=float, default=0.05, help="their log-space std")
+    ap.add_argument("--seed", type=int, default=0, help="the sampled estimators' noise")
     ap.add_argument("--fd-step", type=float, default=0.1, help="log-space step of the slope")
     ap.add_argument("--child", choices=["forward", "grad"], help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -242,10 +301,12 @@ def main() -> None:
         ap.error("--out is required")
     a.out.mkdir(parents=True, exist_ok=True)
     if not a.cost_only:
-        out = tuner_vs_baseline(a)
-        (a.out / "tuner_vs_baseline.json").write_text(json.dumps(out, indent=1))
-        print(f"adam best {min(out['gradient']['best']):.4g}, ES best {out['es']['best'][-1]:.4g},"
-              f" Table I {out['table1_loss']:.4g}")  # fmt: skip
+        out = tuner_vs_cmaes(a)
+        (a.out / "tuner_vs_cmaes.json").write_text(json.dumps(out, indent=1))
+        best = {m: min(min(r["best"]) for r in rs) for m, rs in out["runs"].items()}
+        print(f"Table I {out['table1_loss']:.4g}, adam best {best['adam']:.4g}, CMA-ES best "
+              f"{best['cmaes']:.4g}; rollouts to reach CMA-ES's final "
+              f"{out['cmaes_final_best_mean']:.4g}: {out['rollouts_to_reach_cmaes_final']}")  # fmt: skip
     if a.gradient_quality:
         gq = gradient_quality(a)
         (a.out / "gradient_quality.json").write_text(json.dumps(gq, indent=1))

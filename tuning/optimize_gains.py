@@ -1,15 +1,17 @@
-"""Tune VA-UFIC's K_max, C_m and signal strengths by gradient descent through the MJX loop.
+"""Tune VA-UFIC's K_max, C_m and signal strengths through the MJX loop: adam on gradients
+of the whole loop, or CMA-ES (evosax) with the population vmapped through the loop.
 
-    python tuning/optimize_gains.py --out results/tuning [--steps 20] [--resume]
+    python tuning/optimize_gains.py --out results/tuning [--method adam|cmaes] [--resume]
 
 Trains on sampled curvatures (smooth law, 1 solver iteration, checkpointed steps; see
-`vaufic_jax.tuning`), then evaluates Table I and the tuned gains (the training step of
-lowest loss) on held-out curvatures with the exact law for 20 s. Writes DIR/checkpoint/{params.json,state.npz} after every step,
-DIR/summary.json, DIR/loss.png and DIR/heldout.png.
+`vaufic_jax.tuning`), then evaluates Table I and the tuned gains (the training step or
+candidate of lowest loss) on held-out curvatures with the exact law for 20 s. Writes
+DIR/checkpoint/{params.json,state.npz} after every step (generation), DIR/summary.json,
+DIR/loss.png and DIR/heldout.png.
 
-Cost on a 2-core CPU (measured 2026-12-13): one training step on 4 curvatures x 12 s is
-~90 s after a ~4 min compile of the gradient graph; the held-out evaluation (8 curvatures x
-20 s, Table I and tuned) ~5 min. The default 20 steps take ~40 min in all.
+Cost on a 2-core CPU (measured 2026-12-13, adam): one training step on 4 curvatures x 12 s
+is ~90 s after a ~4 min compile of the gradient graph; the held-out evaluation (8
+curvatures x 20 s, Table I and tuned) ~5 min. The default 20 steps take ~40 min in all.
 """
 
 import argparse
@@ -31,7 +33,8 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     d = tuning.TunerConfig()
     ap.add_argument("--out", type=pathlib.Path, required=True)
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint")
-    ap.add_argument("--steps", type=int, default=d.steps)
+    ap.add_argument("--method", default=d.method, choices=tuning.METHODS)
+    ap.add_argument("--steps", type=int, default=d.steps, help="adam steps / CMA-ES generations")
     ap.add_argument("--n-train", type=int, default=d.n_train)
     ap.add_argument("--train-seed", type=int, default=d.train_seed)
     ap.add_argument("--duration", type=float, default=d.duration_s, help="s per training rollout")
@@ -40,6 +43,10 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
                     help="how per-curvature gradients combine")  # fmt: skip
     ap.add_argument("--clip-factor", type=float, default=d.clip_factor,
                     help="per-env gradient clip, x the batch median norm (0: off)")  # fmt: skip
+    ap.add_argument("--seed", type=int, default=d.seed, help="the tuner's randomness (CMA-ES)")
+    ap.add_argument("--population", type=int, default=d.population,
+                    help="CMA-ES candidates per generation (0: 4 + 3 ln n)")  # fmt: skip
+    ap.add_argument("--sigma0", type=float, default=d.sigma0, help="CMA-ES step, log space")
     ap.add_argument("--temperature", type=float, default=d.temperature, help="smooth-law width")
     ap.add_argument("--vision", default=d.vision, choices=["jax", "oracle", "none"])
     ap.add_argument("--no-checkpoint", action="store_true", help="no jax.checkpoint per step")
@@ -59,12 +66,12 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     loss = loss.with_overrides(a.weights)
     names = tuning.DEFAULT_NAMES + (tuning.FORCE_NAMES if a.force_gains else ())
     cfg = tuning.TunerConfig(
-        names=names, steps=a.steps, n_train=a.n_train, train_seed=a.train_seed,
+        names=names, method=a.method, steps=a.steps, n_train=a.n_train, train_seed=a.train_seed,
         duration_s=a.duration, learning_rate=a.lr, aggregate=a.aggregate,
-        clip_factor=a.clip_factor or None,
-        temperature=a.temperature, vision=a.vision,
-        checkpoint=not a.no_checkpoint, truncate_s=a.truncate or None, loss=loss, n_heldout=a.n_heldout,
-        heldout_seed=a.heldout_seed, eval_duration_s=a.eval_duration,
+        clip_factor=a.clip_factor or None, seed=a.seed, population=a.population,
+        sigma0=a.sigma0, temperature=a.temperature, vision=a.vision,
+        checkpoint=not a.no_checkpoint, truncate_s=a.truncate or None, loss=loss,
+        n_heldout=a.n_heldout, heldout_seed=a.heldout_seed, eval_duration_s=a.eval_duration,
     ).validate()  # fmt: skip
     return cfg, a
 
@@ -79,38 +86,38 @@ def main() -> None:
     train_s = time.perf_counter() - t0
     plots.plot_loss(res.history, cfg.loss, a.out / "loss.png")
 
+    table1 = controller.make_params()
     summary = {
         "config": cfg.to_json(),
         "machine": report.machine(),
         "train": {
+            "method": cfg.method,
             "compile_s": res.compile_s,
             "wall_s": train_s,
             "step_wall_s": [h["wall_s"] for h in res.history],
             "resumed_from_step": res.resumed_from,
             "loss": [h["loss"] for h in res.history],
+            "rollouts": [h["rollouts"] for h in res.history],
             "history": res.history,
         },
-        "table1": tuning.params_json(controller.make_params(), cfg.names),
+        "table1": tuning.params_json(table1, cfg.names),
         "tuned": tuning.params_json(res.best_params, cfg.names),  # the best training step
         "tuned_step": res.best_step,
-        "last": tuning.params_json(res.params, cfg.names),  # after the last update
+        "last": tuning.params_json(res.params, cfg.names),  # last update / CMA-ES mean
     }
     if cfg.n_heldout:
-        ho = tuning.heldout(cfg, {"table1": controller.make_params(), "tuned": res.best_params})
-        summary["heldout"] = {
-            "kinds": ho["kinds"],
-            "compile_s": ho["compile_s"],
-            **{k: {"summary": ho[k]["summary"], "per_env": ho[k]["per_env"],
-                   "wall_s": ho[k]["wall_s"]} for k in ("table1", "tuned")},
-            "tuned_minus_table1": tuning.paired(ho["table1"], ho["tuned"]),
-        }  # fmt: skip
+        t1 = time.perf_counter()
+        summary["heldout"] = ho = tuning.compare(cfg, table1, res.best_params)
+        summary["heldout"]["wall_s"] = time.perf_counter() - t1
         plots.plot_heldout(ho, ("table1", "tuned"), a.out / "heldout.png", cfg.eval_duration_s)
         for k in ("force_mae_n", "motion_mae_y_mm", "alignment_mean_deg", "loss"):
             t, u = (ho[n]["summary"][k] for n in ("table1", "tuned"))
             print(f"{k:22s} table1 {t['mean']:.4g} +- {t['std']:.3g}   "
                   f"tuned {u['mean']:.4g} +- {u['std']:.3g}")  # fmt: skip
+    summary["wall_s"] = time.perf_counter() - t0
     (a.out / "summary.json").write_text(json.dumps(summary, indent=1, default=_default))
-    print(f"wrote {a.out}/summary.json, loss.png" + (", heldout.png" if cfg.n_heldout else ""))
+    print(f"{summary['wall_s']:.0f} s in all; wrote {a.out}/summary.json, loss.png"
+          + (", heldout.png" if cfg.n_heldout else ""))  # fmt: skip
 
 
 def _default(o):

@@ -161,25 +161,25 @@ def plot_heldout(
     save_figure(fig, path)
 
 
-def plot_tuner_vs_baseline(out: dict[str, Any], path: pathlib.Path) -> None:
-    """Training loss against rollouts: the gradient tuner and the gradient-free baseline
-    (`tuning/benchmark_tuner.py`'s result)."""
-    g, e = out["gradient"], out["es"]
-    fig, ax = plt.subplots(figsize=(7, 4))
-    ax.plot(
-        g["rollouts"], g["loss"], "o-", color="C0", ms=3, alpha=0.5, label="adam (loss at step)"
-    )
-    ax.plot(g["rollouts"], g["best"], "-", color="C0", lw=2, label="adam (best so far)")
-    ax.plot(
-        e["rollouts"], e["loss"], ".", color="C1", ms=3, alpha=0.4, label="(1+1)-ES (evaluations)"
-    )
-    ax.plot(e["rollouts"], e["best"], "-", color="C1", lw=2, label="(1+1)-ES (best so far)")
-    ax.axhline(out["table1_loss"], color="k", ls=":", lw=1, label="Table I")
-    ax.set_xlabel(
+def plot_tuner_comparison(out: dict[str, Any], path: pathlib.Path) -> None:
+    """Best training loss so far against rollouts (left) and wall-clock (right), every run
+    of each method (`tuning/benchmark_tuner.py`'s result)."""
+    fig, axes = plt.subplots(1, 2, figsize=(11, 4))
+    for ax, x in zip(axes, ("rollouts", "wall_s"), strict=True):
+        for c, (method, runs) in zip(("C0", "C1"), out["runs"].items(), strict=True):
+            for j, r in enumerate(runs):
+                ax.plot(r[x], r["loss"], ".", color=c, ms=3, alpha=0.3)
+                label = f"{method} (best so far, {len(runs)} run(s))" if j == 0 else None
+                ax.plot(r[x], r["best"], "-", color=c, lw=1.5, alpha=0.8, label=label)
+        ax.axhline(out["table1_loss"], color="k", ls=":", lw=1, label="Table I")
+        ax.axhline(out["cmaes_final_best_mean"], color="C1", ls="--", lw=0.8,
+                   label="CMA-ES final (mean)")  # fmt: skip
+        ax.set_ylabel("training loss")
+        ax.grid(alpha=0.3)
+    axes[0].set_xlabel(
         f"rollouts (1 gradient step = {out['rollouts_per_gradient_step']:.1f} rollout-equivalents)"
     )
-    ax.set_ylabel("training loss")
-    ax.legend(fontsize=8)
-    ax.grid(alpha=0.3)
+    axes[1].set_xlabel("wall-clock [s]")
+    axes[0].legend(fontsize=8)
     fig.tight_layout()
     save_figure(fig, path)

@@ -1,27 +1,45 @@
 """Tuning VA-UFIC's gains through the whole MJX loop.
 
-    theta (log-space gains)  --params.to_params-->  ControllerParams  --rollout-->  Trajectory
-    Trajectory --loss.loss_terms--> weighted loss;  gradients: value_and_grad per scene,
-    combined;  tuners: adam on it;  heldout: Table I vs tuned on unseen curvatures
+    theta (log-space gains) --params.to_params--> ControllerParams --rollout--> Trajectory
+    Trajectory --loss.loss_terms--> weighted loss
+    adam: gradients through the loop (gradients.py);  cmaes: the loss alone, vmapped
+    heldout: Table I against the tuned gains on unseen curvatures, exact law
 
 Modules (one job each; this package only re-exports):
     params     log-space parameters, bounds, load / save of tuned gains
     loss       the training objective's terms and weights, loss(theta, scene, key)
     problem    training / held-out scenes from a seed, the training and evaluation loops
     gradients  per-environment gradients and how they combine into one batch gradient
-    tuners     TunerConfig, checkpoint / resume, the tuner
+    config     TunerConfig (what a run depends on), TuneResult
+    checkpoint save / load of a run's state (resume)
+    adam       the gradient tuner
+    cmaes      CMA-ES (evosax), the population through one vmapped call of the loop
+    tuners     tune(cfg): the method cfg names
     heldout    evaluation on held-out curvatures with the exact law, paired differences
 Figures of a run are in `vaufic_jax.plots` (`plot_loss`, `plot_heldout`).
 """
 
+from vaufic_jax.tuning.adam import training_loss, tune_adam
+from vaufic_jax.tuning.checkpoint import load_checkpoint, save_checkpoint
+from vaufic_jax.tuning.cmaes import make_population_value, tune_cmaes
+from vaufic_jax.tuning.config import METHODS, TunerConfig, TuneResult, default_population
 from vaufic_jax.tuning.gradients import (
     AGGREGATES,
+    ESTIMATOR_FNS,
+    ESTIMATORS,
+    Estimate,
+    EstimatorConfig,
+    alpha_order,
+    blend_alpha,
     combine,
+    first_order,
     make_env_value_and_grad,
     make_value,
     make_value_and_grad,
+    randomized_smoothing,
+    zeroth_order,
 )
-from vaufic_jax.tuning.heldout import evaluate, heldout, paired, spread
+from vaufic_jax.tuning.heldout import compare, evaluate, heldout, paired, spread
 from vaufic_jax.tuning.loss import LossConfig, loss_terms, make_loss_fn, weighted
 from vaufic_jax.tuning.params import (
     BOUNDS,
@@ -45,29 +63,32 @@ from vaufic_jax.tuning.problem import (
     train_config,
     train_model,
 )
-from vaufic_jax.tuning.tuners import (
-    TunerConfig,
-    TuneResult,
-    load_checkpoint,
-    one_plus_one_es,
-    save_checkpoint,
-    tune,
-)
+from vaufic_jax.tuning.tuners import tune
 
 __all__ = [
     "AGGREGATES",
     "BOUNDS",
     "DEFAULT_NAMES",
+    "ESTIMATORS",
+    "ESTIMATOR_FNS",
     "FORCE_NAMES",
+    "METHODS",
+    "Estimate",
+    "EstimatorConfig",
     "LossConfig",
     "Theta",
     "TuneResult",
     "TunerConfig",
     "TuningError",
+    "alpha_order",
+    "blend_alpha",
     "check_names",
     "combine",
+    "compare",
+    "default_population",
     "eval_config",
     "evaluate",
+    "first_order",
     "flatten_theta",
     "from_params",
     "heldout",
@@ -77,19 +98,24 @@ __all__ = [
     "loss_terms",
     "make_env_value_and_grad",
     "make_loss_fn",
+    "make_population_value",
     "make_rollout_batch",
     "make_value",
     "make_value_and_grad",
-    "one_plus_one_es",
     "paired",
     "params_json",
     "project",
+    "randomized_smoothing",
     "save_checkpoint",
     "scenes_from_seed",
     "spread",
     "to_params",
     "train_config",
     "train_model",
+    "training_loss",
     "tune",
+    "tune_adam",
+    "tune_cmaes",
     "weighted",
+    "zeroth_order",
 ]

@@ -1,4 +1,24 @@
-"""Batch gradients of the training loss: per-environment value_and_grad and how they combine.
+"""Gradients of the training loss: per-environment estimators and how they combine.
+
+Estimators (one signature: `estimate(loss_fn, theta, key, cfg) -> Estimate`, loss_fn the
+loss of ONE environment, theta -> (value, aux); a value that is not finite marks a failed
+sample):
+    first_order           jax.value_and_grad through the whole horizon (1 rollout)
+    truncated             the same, through a loop whose backward pass is cut every
+                          `truncate_s` (LoopConfig.truncate_steps); forward values unchanged
+    randomized_smoothing  the mean first-order gradient over K copies theta + sigma w_i,
+                          w_i ~ N(0, I) in log space, vmapped (K + 1 rollouts with the
+                          centre, whose value is reported): the gradient of the Gaussian-
+                          smoothed loss E f(theta + sigma w), if f has no jumps
+    zeroth_order          (1/K) sum (f(theta + sigma w_i) - f(theta)) w_i / sigma, the same
+                          samples: unbiased for the smoothed loss's gradient, jumps included
+    alpha_order           alpha first-order + (1 - alpha) zeroth-order from the same K
+                          samples (Suh, Simchowitz, Zhang, Tedrake, ICML 2022): alpha minimises
+                          the blend's variance, alpha* = s0^2 / (s0^2 + s1^2) (s the samples'
+                          spread), capped so that the blend stays within gamma of the zeroth-
+                          order estimate: alpha |g1 - g0| <= gamma - eps, eps the vector
+                          Bernstein bound on the zeroth-order mean's error at confidence
+                          1 - delta; alpha = 0 where eps > gamma
 
 - Full horizon by default rather than truncated backpropagation (`TunerConfig.truncate_s`),
   because the gains act through slow state: cutting the whole carry every 0.5 s zeroes
@@ -31,13 +51,149 @@
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from collections.abc import Callable
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import optax
+from jax.flatten_util import ravel_pytree
 
-from vaufic_jax.tuning.params import TuningError
+from vaufic_jax.tuning.params import Theta, TuningError
+
+ESTIMATORS = ("first_order", "truncated", "randomized_smoothing", "zeroth_order", "alpha_order")
+SAMPLED = ("randomized_smoothing", "zeroth_order", "alpha_order")
+DEFAULT_TRUNCATE_S = 3.0  # the `truncated` estimator's window when none is given
+
+
+@dataclasses.dataclass(frozen=True)
+class EstimatorConfig:
+    """How a gradient is estimated (module docstring); static."""
+
+    name: str = "first_order"
+    samples: int = 4  # K perturbed copies of theta (the sampled estimators)
+    sigma: float = 0.05  # perturbation std in log space (5 % per parameter)
+    bias_tol: float = 0.5  # alpha_order: gamma as a fraction of |zeroth-order mean|
+    confidence: float = 0.95  # alpha_order: 1 - delta of the Bernstein bound
+
+    def validate(self) -> EstimatorConfig:
+        if self.name not in ESTIMATORS:
+            raise TuningError(f"estimator must be one of {ESTIMATORS}, got {self.name!r}")
+        if self.samples < 2 or not self.sigma > 0:
+            raise TuningError("an estimator needs samples >= 2 and sigma > 0")
+        if not (self.bias_tol >= 0 and 0 < self.confidence < 1):
+            raise TuningError("bias_tol must be >= 0 and confidence in (0, 1)")
+        return self
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> EstimatorConfig:
+        return cls(**d).validate()
+
+
+class Estimate(NamedTuple):
+    value: jax.Array  # () the loss at theta
+    grad: Theta  # the estimated gradient, theta's structure
+    n_rollouts: int  # rollouts (forward + backward) the estimate cost
+    aux: Any  # loss_fn's aux at theta
+    info: dict[str, jax.Array]  # diagnostics: alpha, eps, samples kept
+
+
+def first_order(loss_fn: Callable, theta: Theta, key: jax.Array, cfg: EstimatorConfig) -> Estimate:
+    """The exact gradient of this rollout (full horizon, or cut where the loop cuts it)."""
+    del key
+    (value, aux), grad = jax.value_and_grad(loss_fn, has_aux=True)(theta)
+    return Estimate(value, grad, 1, aux, {})
+
+
+def _samples(loss_fn: Callable, theta: Theta, key: jax.Array, cfg: EstimatorConfig):
+    """Values (K + 1,), gradients (K + 1, d) at theta (index 0) and theta + sigma w_i, the
+    noise w (K, d), the samples kept (K,) bool, the centre's aux, unravel."""
+    flat, unravel = ravel_pytree(theta)
+    w = jax.random.normal(key, (cfg.samples, flat.size), flat.dtype)
+    points = jnp.concatenate([flat[None], flat[None] + cfg.sigma * w])
+
+    def f(x):
+        return loss_fn(unravel(x))
+
+    (values, aux), grads = jax.vmap(jax.value_and_grad(f, has_aux=True))(points)
+    kept = jnp.isfinite(values[1:]) & jnp.all(jnp.isfinite(grads[1:]), axis=1)
+    centre_aux = jax.tree.map(lambda a: a[0], aux)
+    return values, grads, w, kept, centre_aux, unravel
+
+
+def _masked_mean(x: jax.Array, kept: jax.Array) -> jax.Array:
+    return jnp.sum(jnp.where(kept[:, None], x, 0.0), axis=0) / jnp.maximum(jnp.sum(kept), 1)
+
+
+def _zeroth(values: jax.Array, w: jax.Array, kept: jax.Array, sigma: float) -> jax.Array:
+    """Per-sample zeroth-order estimates (K, d); zero where a sample is not kept."""
+    df = jnp.where(kept, values[1:] - values[0], 0.0)
+    return df[:, None] * w / sigma
+
+
+def randomized_smoothing(
+    loss_fn: Callable, theta: Theta, key: jax.Array, cfg: EstimatorConfig
+) -> Estimate:
+    """Mean first-order gradient over K Gaussian-perturbed copies of theta (vmapped)."""
+    values, grads, _, kept, aux, unravel = _samples(loss_fn, theta, key, cfg)
+    g = _masked_mean(grads[1:], kept)
+    return Estimate(values[0], unravel(g), cfg.samples + 1, aux, {"kept": jnp.sum(kept)})
+
+
+def zeroth_order(loss_fn: Callable, theta: Theta, key: jax.Array, cfg: EstimatorConfig) -> Estimate:
+    """Zeroth-order (Gaussian-smoothing) estimate from the same K samples."""
+    values, _, w, kept, aux, unravel = _samples(loss_fn, theta, key, cfg)
+    g = _masked_mean(_zeroth(values, w, kept, cfg.sigma), kept)
+    return Estimate(values[0], unravel(g), cfg.samples + 1, aux, {"kept": jnp.sum(kept)})
+
+
+def blend_alpha(
+    fo: jax.Array, zo: jax.Array, kept: jax.Array, cfg: EstimatorConfig
+) -> tuple[jax.Array, dict[str, jax.Array]]:
+    """(alpha, diagnostics) of the alpha-order blend of per-sample first-order (K, d) and
+    zeroth-order (K, d) estimates (Suh et al. 2022, Sec. 4): alpha* = s0^2 / (s0^2 + s1^2),
+    s^2 the trace of the samples' covariance; eps = sqrt(2 s0^2 log((d+1)/delta) / n) +
+    2 L log((d+1)/delta) / (3 n), L = max_i |zo_i - mean zo| (plug-in bound); gamma =
+    bias_tol |mean zo|; alpha = min(alpha*, (gamma - eps) / |mean fo - mean zo|), 0 where
+    eps > gamma."""
+    n = jnp.maximum(jnp.sum(kept), 2).astype(fo.dtype)
+    g1, g0 = _masked_mean(fo, kept), _masked_mean(zo, kept)
+    dev1 = jnp.where(kept[:, None], fo - g1, 0.0)
+    dev0 = jnp.where(kept[:, None], zo - g0, 0.0)
+    var1 = jnp.sum(dev1**2) / (n - 1)
+    var0 = jnp.sum(dev0**2) / (n - 1)
+    log_term = math.log((fo.shape[1] + 1) / (1.0 - cfg.confidence))
+    L = jnp.max(jnp.sqrt(jnp.sum(dev0**2, axis=1)))
+    eps = jnp.sqrt(2.0 * var0 * log_term / n) + 2.0 * L * log_term / (3.0 * n)
+    gamma = cfg.bias_tol * jnp.sqrt(jnp.sum(g0**2))
+    alpha_star = var0 / jnp.maximum(var0 + var1, 1e-30)
+    diff = jnp.sqrt(jnp.sum((g1 - g0) ** 2))
+    cap = (gamma - eps) / jnp.maximum(diff, 1e-30)
+    alpha = jnp.where(eps > gamma, 0.0, jnp.clip(jnp.minimum(alpha_star, cap), 0.0, 1.0))
+    alpha = jnp.where(jnp.isfinite(alpha), alpha, 0.0)
+    info = {"alpha": alpha, "alpha_star": alpha_star, "eps": eps, "gamma": gamma, "diff": diff}
+    return alpha, info
+
+
+def alpha_order(loss_fn: Callable, theta: Theta, key: jax.Array, cfg: EstimatorConfig) -> Estimate:
+    """alpha first-order + (1 - alpha) zeroth-order from the same K samples (blend_alpha)."""
+    values, grads, w, kept, aux, unravel = _samples(loss_fn, theta, key, cfg)
+    fo = jnp.where(kept[:, None], grads[1:], 0.0)
+    zo = _zeroth(values, w, kept, cfg.sigma)
+    alpha, info = blend_alpha(fo, zo, kept, cfg)
+    g = alpha * _masked_mean(fo, kept) + (1.0 - alpha) * _masked_mean(zo, kept)
+    return Estimate(values[0], unravel(g), cfg.samples + 1, aux, {**info, "kept": jnp.sum(kept)})
+
+
+ESTIMATOR_FNS: dict[str, Callable[..., Estimate]] = {
+    "first_order": first_order,
+    "truncated": first_order,  # the loop cuts the backward pass (problem.train_config)
+    "randomized_smoothing": randomized_smoothing,
+    "zeroth_order": zeroth_order,
+    "alpha_order": alpha_order,
+}
 
 
 def _batch_mean(values: jax.Array, ok: jax.Array) -> jax.Array:
@@ -81,47 +237,65 @@ def combine(
     return jax.tree.map(lambda g: _batch_mean(g, ok), clean), scale
 
 
-def make_env_value_and_grad(loss_fn: Callable) -> Callable:
-    """Jitted f(theta, scenes, keys) -> (values (n,), terms {name: (n,)}, grads (n, ...),
-    norms (n,), ok (n,) bool): each environment's value_and_grad inside `lax.map` (one tape
-    at a time); ok is False where the environment failed or a value or gradient is not
-    finite."""
-    vg = jax.value_and_grad(loss_fn, has_aux=True)
+def make_env_value_and_grad(
+    loss_fn: Callable, estimator: EstimatorConfig = EstimatorConfig()
+) -> Callable:
+    """Jitted f(theta, scenes, keys, key=None) -> (values (n,), terms {name: (n,)}, grads
+    (n, ...), norms (n,), ok (n,) bool, info {name: (n,)}): each environment's `estimator`
+    inside `lax.map` (one environment at a time; a sampled estimator vmaps its K + 1 copies);
+    ok is False where the environment failed or a value or gradient is not finite. key: the
+    estimator's randomness (folded with the environment index; None: PRNGKey(0)).
+    loss_fn: one environment's loss (theta, scene, key) -> (value, (terms, failed))."""
+    estimator.validate()
+    est = ESTIMATOR_FNS[estimator.name]
 
-    def one(theta, sk):
-        (val, (terms, failed)), g = vg(theta, *sk)
-        norm = optax.tree.norm(g)
-        return val, terms, g, norm, jnp.isfinite(val) & jnp.isfinite(norm) & ~failed
+    def one(theta, scene, noise_key, est_key):
+        def f(th):  # a failed rollout reads as a non-finite value (samples left out)
+            val, (terms, failed) = loss_fn(th, scene, noise_key)
+            return jnp.where(failed, jnp.nan, val), terms
+
+        e = est(f, theta, est_key, estimator)
+        norm = optax.tree.norm(e.grad)
+        ok = jnp.isfinite(e.value) & jnp.isfinite(norm)
+        return e.value, e.aux, e.grad, norm, ok, e.info
 
     @jax.jit
-    def f(theta, scenes, keys):
-        return jax.lax.map(lambda sk: one(theta, sk), (scenes, keys))
+    def f(theta, scenes, keys, key=None):
+        key = jax.random.PRNGKey(0) if key is None else key
+        est_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(keys.shape[0]))
+        return jax.lax.map(lambda a: one(theta, *a), (scenes, keys, est_keys))
 
     return f
 
 
 def make_value_and_grad(
-    loss_fn: Callable, clip_factor: float | None = 3.0, aggregate: str = "clip"
+    loss_fn: Callable,
+    clip_factor: float | None = 3.0,
+    aggregate: str = "clip",
+    estimator: EstimatorConfig = EstimatorConfig(),
 ) -> Callable:
-    """Jitted f(theta, scenes, keys) -> (mean loss, grad, info) over a batch (leading axis).
+    """Jitted f(theta, scenes, keys, key=None) -> (mean loss, grad, info) over a batch
+    (leading axis).
 
-    Each environment's value_and_grad (`make_env_value_and_grad`), combined by `combine`
-    (`aggregate`, `clip_factor`); failed or non-finite environments are left out. On some
-    curvatures the gradient through seconds of contact explodes (measured: norms 1e4-4e11
-    on one of 4 training curvatures, 1-300 on the others), and one such environment would
-    otherwise set the whole step's direction.
-    info: {"loss", "grad_norm", "clip_scale": (n,), "terms": {name: (n,)}, "ok": (n,) bool}.
+    Each environment's gradient by `estimator` (`make_env_value_and_grad`), combined by
+    `combine` (`aggregate`, `clip_factor`); failed or non-finite environments are left out.
+    On some curvatures the gradient through seconds of contact explodes (measured: norms
+    1e4-4e11 on one of 4 training curvatures, 1-300 on the others), and one such
+    environment would otherwise set the whole step's direction.
+    info: {"loss", "grad_norm", "clip_scale": (n,), "terms": {name: (n,)}, "ok": (n,) bool,
+    "estimator": {name: (n,)}}.
     """
     if aggregate not in AGGREGATES:
         raise TuningError(f"aggregate must be one of {AGGREGATES}, got {aggregate!r}")
-    per_env = make_env_value_and_grad(loss_fn)
+    per_env = make_env_value_and_grad(loss_fn, estimator)
 
     @jax.jit
-    def f(theta, scenes, keys):
-        vals, terms, grads, norms, ok = per_env(theta, scenes, keys)
+    def f(theta, scenes, keys, key=None):
+        vals, terms, grads, norms, ok, est_info = per_env(theta, scenes, keys, key)
         grad, scale = combine(grads, norms, ok, aggregate, clip_factor)
         loss = _batch_mean(jnp.where(ok, vals, 0.0), ok)
-        info = {"loss": vals, "grad_norm": norms, "clip_scale": scale, "terms": terms, "ok": ok}
+        info = {"loss": vals, "grad_norm": norms, "clip_scale": scale, "terms": terms, "ok": ok,
+                "estimator": est_info}  # fmt: skip
         return loss, grad, info
 
     return f

@@ -17,9 +17,9 @@ import numpy as np
 
 from vaufic_jax import metrics, robot, rollout
 from vaufic_jax.controller import ControllerParams
+from vaufic_jax.tuning.config import TunerConfig
 from vaufic_jax.tuning.loss import LossConfig, loss_terms, weighted
 from vaufic_jax.tuning.problem import eval_config, make_rollout_batch, scenes_from_seed
-from vaufic_jax.tuning.tuners import TunerConfig
 
 
 def _scalar_metrics(m: dict[str, Any]) -> dict[str, float]:
@@ -112,3 +112,21 @@ def paired(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
         )
         out[k] = {**spread(d), "n_lower": int(np.sum(d < 0)), "n_higher": int(np.sum(d > 0))}
     return out
+
+
+def compare(
+    cfg: TunerConfig, table1: ControllerParams, tuned: ControllerParams, **kw: Any
+) -> dict[str, Any]:
+    """`heldout` of Table I and the tuned gains as a run's summary records it: the kinds,
+    compile time, each candidate's summary / per-environment metrics / wall time, and the
+    paired differences "tuned_minus_table1". kw: `heldout`'s options."""
+    ho = heldout(cfg, {"table1": table1, "tuned": tuned}, **kw)
+    return {
+        "kinds": ho["kinds"],
+        "compile_s": ho["compile_s"],
+        **{
+            k: {"summary": ho[k]["summary"], "per_env": ho[k]["per_env"], "wall_s": ho[k]["wall_s"]}
+            for k in ("table1", "tuned")
+        },
+        "tuned_minus_table1": paired(ho["table1"], ho["tuned"]),
+    }

@@ -1,0 +1,170 @@
+"""The gradient-free tuner: CMA-ES (evosax) in the same log-space box, the whole population
+through one vmapped call of the loop per generation.
+
+    ask (jit)  ->  P candidates theta_i  ->  loss of every (candidate, curvature) pair in one
+    vmap of the training loop  ->  fitness_i  ->  tell (jit)
+
+Same objective as the gradient tuner (`adam.training_loss`: smooth law, 1 solver
+iteration, the same training curvatures and noise keys). CMA-ES samples in the unbounded
+log space; a candidate is scored at its projection onto the box (`params.to_params`, as
+every theta is) plus `bound_penalty` |theta - project(theta)|^2, the penalty keeping the
+search distribution near the box where the projected loss is flat. A candidate for which
+any curvature fails (NaN / blow-up) gets fitness NaN, which evosax ranks last (a failure
+must not lower a candidate's mean by dropping its worst curvature). Randomness: one key
+per generation, `fold_in(PRNGKey(cfg.seed), generation)`, so a resumed run reproduces
+the uninterrupted one exactly.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import time
+from collections.abc import Callable
+from typing import Any
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from evosax.algorithms import CMA_ES
+
+from vaufic_jax import controller, rollout
+from vaufic_jax.tuning.adam import best_entry, training_loss
+from vaufic_jax.tuning.checkpoint import load_checkpoint, save_checkpoint
+from vaufic_jax.tuning.config import TunerConfig, TuneResult
+from vaufic_jax.tuning.params import Theta, from_params, params_json, project, to_params
+from vaufic_jax.tuning.problem import scenes_from_seed
+
+
+def make_population_value(loss_fn: Callable) -> Callable:
+    """Jitted f(thetas (P, ...), scenes (n, ...), keys (n, 2)) -> (loss (P,), info): each
+    candidate's mean loss over the n environments, all P x n rollouts in one vmapped call
+    of `loss_fn` (one environment's loss, `loss.make_loss_fn`). loss is NaN for a candidate
+    where any environment failed or is not finite. info: {"loss": (P, n), "terms": {name:
+    (P, n)}, "ok": (P, n) bool}."""
+
+    def per_candidate(theta, scenes, keys):
+        return jax.vmap(lambda s, k: loss_fn(theta, s, k))(scenes, keys)
+
+    @jax.jit
+    def f(thetas, scenes, keys):
+        vals, (terms, failed) = jax.vmap(per_candidate, in_axes=(0, None, None))(
+            thetas, scenes, keys
+        )
+        ok = ~failed & jnp.isfinite(vals)
+        loss = jnp.where(jnp.all(ok, axis=1), jnp.mean(vals, axis=1), jnp.nan)
+        return loss, {"loss": vals, "terms": terms, "ok": ok}
+
+    return f
+
+
+def bound_violation(thetas: Theta) -> jax.Array:
+    """|theta - project(theta)|^2 per candidate (leading axis P)."""
+    proj = jax.vmap(project)(thetas)
+    sq = jax.tree.map(
+        lambda a, b: jnp.sum((a - b).reshape(a.shape[0], -1) ** 2, axis=1), thetas, proj
+    )
+    return sum(jax.tree.leaves(sq))
+
+
+def make_strategy(cfg: TunerConfig, theta0: Theta) -> tuple[CMA_ES, Any]:
+    """(evosax CMA_ES, its params with std_init = cfg.sigma0) for theta0's structure."""
+    n_dims = sum(int(np.size(v)) for v in theta0.values())
+    es = CMA_ES(population_size=cfg.population_size(n_dims), solution=theta0)
+    return es, es.default_params.replace(std_init=jnp.asarray(cfg.sigma0, jnp.float32))
+
+
+def tune_cmaes(
+    cfg: TunerConfig,
+    out_dir: pathlib.Path,
+    *,
+    resume: bool = False,
+    progress: bool = True,
+    population_value: Callable | None = None,
+    data: tuple[rollout.Scene, jax.Array] | None = None,
+) -> TuneResult:
+    """CMA-ES on the mean training loss; `cfg.steps` generations of
+    `cfg.population_size(n)` candidates, checkpointed to out_dir/checkpoint after each.
+
+    population_value / data: a `make_population_value` function (jitted or compiled) and
+    its (scenes, keys) to reuse (tests, benchmarks); built from cfg when None.
+    """
+    cfg.validate()
+    ckpt = pathlib.Path(out_dir) / "checkpoint"
+    base = controller.make_params()
+    scenes, keys = data if data is not None else scenes_from_seed(cfg.train_seed, cfg.n_train)[:2]
+    if population_value is None:
+        population_value = make_population_value(training_loss(cfg, base))
+    theta0 = from_params(base, cfg.names)
+    es, es_params = make_strategy(cfg, theta0)
+    key = jax.random.PRNGKey(cfg.seed)
+    state = es.init(key, theta0, es_params)
+    gen0, history = 0, []
+    if resume and (ckpt / "state.npz").exists():
+        gen0, _, state, history = load_checkpoint(ckpt, cfg, state)
+
+    @jax.jit
+    def ask(state, gen):
+        k_ask, _ = jax.random.split(jax.random.fold_in(key, gen))
+        pop, state = es.ask(k_ask, state, es_params)
+        return pop, jax.vmap(project)(pop), bound_violation(pop), state
+
+    @jax.jit
+    def tell(state, gen, pop, fitness):
+        _, k_tell = jax.random.split(jax.random.fold_in(key, gen))
+        state, _ = es.tell(k_tell, pop, fitness, state, es_params)
+        return state
+
+    t0 = time.perf_counter()
+    compiled = population_value
+    if hasattr(population_value, "lower") and gen0 < cfg.steps:
+        _, proj, _, _ = ask(state, gen0)
+        compiled = population_value.lower(proj, scenes, keys).compile()
+    compile_s = time.perf_counter() - t0
+
+    bar = None
+    if progress:
+        from tqdm import tqdm
+
+        bar = tqdm(total=cfg.steps, initial=min(gen0, cfg.steps), desc="cma-es", unit="gen")
+    n = len(keys)
+    for gen in range(gen0, cfg.steps):
+        t1 = time.perf_counter()
+        pop, proj, violation, state = ask(state, gen)
+        loss, info = compiled(proj, scenes, keys)
+        fitness = loss + cfg.bound_penalty * violation
+        state = tell(state, gen, pop, fitness)
+        jax.block_until_ready(state)
+        wall = time.perf_counter() - t1
+        loss = np.asarray(loss)
+        ok = np.asarray(info["ok"])
+        i = int(np.nanargmin(loss)) if np.any(np.isfinite(loss)) else 0  # best evaluated
+        best_theta = jax.tree.map(lambda a, i=i: a[i], proj)
+        history.append(
+            {
+                "step": gen,
+                "loss": float(loss[i]),  # the generation's best candidate
+                "terms": {k: float(np.mean(np.asarray(v)[i])) for k, v in info["terms"].items()},
+                "n_ok": int(np.sum(ok[i])),
+                "pop_loss": loss.tolist(),
+                "pop_n_ok": ok.sum(axis=1).tolist(),
+                "bound_violation": np.asarray(violation).tolist(),
+                "sigma": float(state.std),
+                "params": params_json(to_params(best_theta, base), cfg.names),
+                "rollouts": (history[-1]["rollouts"] if history else 0) + int(ok.size),
+                "wall_s": wall,
+            }
+        )
+        mean = project(es.get_mean(state))
+        save_checkpoint(ckpt, cfg, gen + 1, mean, state, history, base)
+        if bar is not None:
+            bar.set_postfix(best=f"{loss[i]:.4g}", sigma=f"{float(state.std):.3g}")
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    mean = project(es.get_mean(state))
+    best = best_entry(history, n)
+    best_params = controller.make_params(**best["params"]) if best else to_params(mean, base)
+    return TuneResult(
+        mean, to_params(mean, base), history, compile_s, gen0,
+        best["step"] if best else gen0, best_params,
+    )  # fmt: skip

@@ -1,0 +1,128 @@
+"""What a tuning run depends on (`TunerConfig`, saved with its checkpoint) and what it
+returns (`TuneResult`)."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from typing import Any
+
+from vaufic_jax.controller import ControllerParams
+from vaufic_jax.tuning.gradients import AGGREGATES, DEFAULT_TRUNCATE_S, EstimatorConfig
+from vaufic_jax.tuning.loss import LossConfig
+from vaufic_jax.tuning.params import DEFAULT_NAMES, Theta, TuningError, check_names
+
+METHODS = ("adam", "cmaes")
+
+
+def default_population(n_dims: int) -> int:
+    """CMA-ES's default population, 4 + floor(3 ln n) (Hansen 2016, arXiv 1604.00772,
+    Table 1): 10 for the default 10 log-parameters."""
+    return 4 + math.floor(3 * math.log(n_dims))
+
+
+@dataclasses.dataclass(frozen=True)
+class TunerConfig:
+    """Everything a tuning run depends on (saved with its checkpoint; resume checks it).
+
+    steps: adam updates, or CMA-ES generations (method="cmaes").
+    estimator: how adam's per-curvature gradients are estimated (gradients.py).
+    truncate_s: the backward pass cut every truncate_s of simulated time (None: the full
+      horizon; estimator "truncated" without it: gradients.DEFAULT_TRUNCATE_S).
+    seed: the tuner's own randomness (CMA-ES samples, the sampled estimators' noise).
+    population: CMA-ES candidates per generation (0: `default_population`).
+    sigma0: CMA-ES's initial step size in log space (0.2: ~20 % per parameter).
+    bound_penalty: CMA-ES candidates are scored at their projection onto the box (as every
+      theta is, `to_params`) plus bound_penalty * |theta - project(theta)|^2 [per log-unit^2],
+      so the search distribution does not drift where the loss is flat.
+    """
+
+    names: tuple[str, ...] = DEFAULT_NAMES
+    method: str = "adam"
+    steps: int = 20
+    n_train: int = 4
+    train_seed: int = 0
+    duration_s: float = 12.0  # simulated s per training rollout (rho_align ramps over ~8 s)
+    learning_rate: float = 0.1  # adam, in log space: ~10 % per step at most
+    aggregate: str = "direction"  # how per-env gradients combine (gradients.combine)
+    clip_factor: float | None = 3.0  # aggregate="clip": x the batch median norm
+    temperature: float = 0.05  # smooth-law width
+    vision: str = "jax"
+    checkpoint: bool = True
+    truncate_s: float | None = None  # truncated backprop window [s] (None: full horizon)
+    estimator: EstimatorConfig = EstimatorConfig()
+    seed: int = 0
+    population: int = 0
+    sigma0: float = 0.2
+    bound_penalty: float = 1.0
+    loss: LossConfig = LossConfig()
+    n_heldout: int = 8
+    heldout_seed: int = 1
+    eval_duration_s: float = 20.0
+
+    def validate(self) -> TunerConfig:
+        check_names(self.names)
+        self.loss.validate()
+        self.estimator.validate()
+        if self.method not in METHODS:
+            raise TuningError(f"method must be one of {METHODS}, got {self.method!r}")
+        if self.steps < 0 or self.n_train < 1 or self.n_heldout < 0:
+            raise TuningError("steps >= 0, n_train >= 1 and n_heldout >= 0 are needed")
+        if self.train_seed == self.heldout_seed:
+            raise TuningError("the held-out seed must differ from the training seed")
+        if self.truncate_s is not None and not 0 < self.truncate_s <= self.duration_s:
+            raise TuningError(
+                f"truncate_s must be in (0, duration_s] or None, got {self.truncate_s}"
+            )
+        if self.aggregate not in AGGREGATES:
+            raise TuningError(f"aggregate must be one of {AGGREGATES}, got {self.aggregate!r}")
+        if self.clip_factor is not None and not self.clip_factor > 0:
+            raise TuningError(f"clip_factor must be > 0 or None, got {self.clip_factor}")
+        if not (self.learning_rate > 0 and self.temperature > 0 and self.duration_s > 0):
+            raise TuningError("learning_rate, temperature and duration_s must be > 0")
+        if self.vision not in ("jax", "oracle", "none"):
+            raise TuningError(f"vision must be jax, oracle or none, got {self.vision!r}")
+        if self.population < 0 or self.population == 1:
+            raise TuningError(f"population must be 0 (default) or >= 2, got {self.population}")
+        if not (self.sigma0 > 0 and self.bound_penalty >= 0):
+            raise TuningError("sigma0 must be > 0 and bound_penalty >= 0")
+        return self
+
+    @property
+    def backprop_window_s(self) -> float | None:
+        """The training loop's truncation window (None: the full horizon)."""
+        if self.estimator.name == "truncated" and self.truncate_s is None:
+            return min(DEFAULT_TRUNCATE_S, self.duration_s)
+        return self.truncate_s
+
+    def population_size(self, n_dims: int) -> int:
+        return self.population or default_population(n_dims)
+
+    def to_json(self) -> dict[str, Any]:
+        d = dataclasses.asdict(self)
+        d["names"] = list(self.names)
+        return d
+
+    @classmethod
+    def from_json(cls, d: dict[str, Any]) -> TunerConfig:
+        d = dict(d)
+        d["names"] = tuple(d["names"])
+        d["loss"] = LossConfig.from_dict(d["loss"])
+        if "estimator" in d:
+            d["estimator"] = EstimatorConfig.from_dict(d["estimator"])
+        return cls(**d).validate()
+
+
+@dataclasses.dataclass
+class TuneResult:
+    """theta, params: after the last update (adam) or the search mean (CMA-ES); best_*: the
+    evaluated step / candidate of lowest training loss (the contact dynamics make the loss
+    jump between steps, so the last step need not be the best)."""
+
+    theta: Theta
+    params: ControllerParams
+    history: list[dict[str, Any]]  # per step / generation: loss, terms, rollouts, wall time
+    compile_s: float
+    resumed_from: int
+    best_step: int
+    best_params: ControllerParams
