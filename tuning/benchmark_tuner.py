@@ -45,14 +45,15 @@ import jax
 import numpy as np
 
 from vaufic_jax import controller, plots, report, tuning
+from vaufic_jax.contact import CONTACT_MODELS
 
 
 def _setup(n: int, duration_s: float, cfg: tuning.TunerConfig, checkpoint: bool = True):
     """n training scenes, their keys and kinds, Table I and the training loss of `cfg`."""
     scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, n)
     base = controller.make_params()
-    train = tuning.train_config(duration_s, cfg.temperature, cfg.vision, checkpoint, cfg.truncate_s)
-    loss = tuning.make_loss_fn(tuning.train_model(), train, cfg.loss, base)
+    c = dataclasses.replace(cfg, duration_s=duration_s, checkpoint=checkpoint)
+    loss = tuning.training_loss(c, base)
     return scenes, keys, kinds, base, loss
 
 
@@ -66,9 +67,9 @@ def _rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # KiB on Linux
 
 
-def child(mode: str, n: int, duration_s: float, checkpoint: bool) -> dict:
+def child(mode: str, n: int, duration_s: float, checkpoint: bool, contact: str) -> dict:
     """One measurement in this process: compile, then one call."""
-    cfg = tuning.TunerConfig()
+    cfg = tuning.TunerConfig(contact=contact)
     scenes, keys, _, base, loss = _setup(n, duration_s, cfg, checkpoint)
     theta = tuning.from_params(base, cfg.names)
     rss0 = _rss_gb()
@@ -80,13 +81,14 @@ def child(mode: str, n: int, duration_s: float, checkpoint: bool) -> dict:
     out, run_s = _timed(compiled, theta, scenes, keys)
     return {
         "mode": mode, "n_envs": n, "duration_s": duration_s, "checkpoint": checkpoint,
+        "contact": contact,
         "compile_s": compile_s, "run_s": run_s, "env_steps_per_s": n * duration_s * 1e3 / run_s,
         "rss_before_compile_gb": rss0, "rss_peak_after_compile_gb": rss_compile,
         "rss_peak_gb": _rss_gb(), "loss": float(out[0]), "ok": np.asarray(out[-1]["ok"]).tolist(),
     }  # fmt: skip
 
 
-def measure_cost(n: int, duration_s: float, extra: list[str]) -> dict:
+def measure_cost(n: int, duration_s: float, extra: list[str], contact: str) -> dict:
     runs = {}
     modes = [("forward", duration_s, True), ("grad", duration_s, True)]
     for spec in extra:  # e.g. "grad:2:0" = gradient, 2 s, no checkpoint
@@ -95,6 +97,7 @@ def measure_cost(n: int, duration_s: float, extra: list[str]) -> dict:
     for mode, d, ck in modes:
         cmd = [sys.executable, __file__, "--child", mode, "--cost-n", str(n)]
         cmd += ["--cost-duration", str(d), "--cost-checkpoint", str(int(ck))]
+        cmd += ["--contact", contact]
         print("measuring", mode, f"{n} envs x {d} s, checkpoint={ck}", flush=True)
         res = subprocess.run(cmd, capture_output=True, text=True, check=False)
         line = [ln for ln in res.stdout.splitlines() if ln.startswith("{")]
@@ -109,8 +112,8 @@ def measure_cost(n: int, duration_s: float, extra: list[str]) -> dict:
     if "run_s" in fwd and "run_s" in grd:
         out["grad_over_forward_time"] = grd["run_s"] / fwd["run_s"]
         out["grad_rss_peak_gb"] = grd["rss_peak_gb"]
-        out["goal"] = {"time_ratio_at_most": 10.0, "rss_gb_at_most": 4.0}
-        out["meets_goal"] = bool(out["grad_over_forward_time"] <= 10 and grd["rss_peak_gb"] <= 4)
+        out["goal"] = {"time_ratio_at_most": 4.0, "rss_gb_at_most": 1.0}
+        out["meets_goal"] = bool(out["grad_over_forward_time"] <= 4 and grd["rss_peak_gb"] <= 1)
     return out
 
 
@@ -136,7 +139,8 @@ def tuner_vs_cmaes(a: argparse.Namespace) -> dict:
     rollout budget, `--seeds` seeds each (a deterministic gradient estimator runs once)."""
     est = tuning.EstimatorConfig(name=a.estimator, samples=a.samples, sigma=a.sigma)
     cfg = tuning.TunerConfig(
-        n_train=a.n_train, duration_s=a.duration, vision=a.vision, estimator=est.validate(),
+        n_train=a.n_train, duration_s=a.duration, vision=a.vision, contact=a.contact,
+        estimator=est.validate(),
         truncate_s=(a.truncate or None) if a.estimator == "truncated" else None,
     ).validate()  # fmt: skip
     scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, a.n_train)
@@ -146,7 +150,7 @@ def tuner_vs_cmaes(a: argparse.Namespace) -> dict:
     key0 = jax.random.PRNGKey(0)
     n_dims = tuning.flatten_theta(theta0)[0].size
     pop_size = cfg.population_size(n_dims) if not a.population else a.population
-    forward = tuning.training_loss(dataclasses.replace(cfg, truncate_s=None), base)
+    forward = loss  # truncation cuts only the backward pass
     t0 = time.perf_counter()
     value = tuning.make_value(forward).lower(theta0, scenes, keys).compile()
     t1 = time.perf_counter()
@@ -211,7 +215,9 @@ def _cos(a: np.ndarray, b: np.ndarray) -> float:
 
 def gradient_quality(a: argparse.Namespace) -> dict:
     """Each estimator's batch gradient at Table I against the loss's finite-scale slope."""
-    cfg = tuning.TunerConfig(n_train=a.n_train, duration_s=a.duration, vision=a.vision).validate()
+    cfg = tuning.TunerConfig(
+        n_train=a.n_train, duration_s=a.duration, vision=a.vision, contact=a.contact
+    ).validate()
     scenes, keys, kinds, base, loss = _setup(a.n_train, a.duration, cfg)
     theta0 = tuning.from_params(base, cfg.names)
     flat0, unflatten = tuning.flatten_theta(theta0)
@@ -274,6 +280,8 @@ def main() -> None:
     ap.add_argument("--estimator", default="first_order", choices=tuning.ESTIMATORS,
                     help="adam's gradient estimator in the comparison")  # fmt: skip
     ap.add_argument("--vision", default=d.vision, choices=["jax", "oracle", "none"])
+    ap.add_argument("--contact", default=d.contact, choices=sorted(CONTACT_MODELS),
+                    help="training rollouts' contact model")  # fmt: skip
     ap.add_argument("--population", type=int, default=0, help="CMA-ES (0: 4 + 3 ln n)")
     ap.add_argument("--truncate", type=float, default=d.truncate_s,
                     help="truncated backprop window, s (0: full horizon)")  # fmt: skip
@@ -295,7 +303,8 @@ def main() -> None:
     ap.add_argument("--child", choices=["forward", "grad"], help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
-        print(json.dumps(child(a.child, a.cost_n, a.cost_duration, bool(a.cost_checkpoint))))
+        print(json.dumps(child(a.child, a.cost_n, a.cost_duration, bool(a.cost_checkpoint),
+                               a.contact)))  # fmt: skip
         return
     if a.out is None:
         ap.error("--out is required")
@@ -311,7 +320,7 @@ def main() -> None:
         gq = gradient_quality(a)
         (a.out / "gradient_quality.json").write_text(json.dumps(gq, indent=1))
     if a.measure_cost or (a.cost_only and not a.gradient_quality):
-        cost = measure_cost(a.cost_n, a.cost_duration, a.cost_extra)
+        cost = measure_cost(a.cost_n, a.cost_duration, a.cost_extra, a.contact)
         (a.out / "cost.json").write_text(json.dumps(cost, indent=1))
         print(json.dumps({k: v for k, v in cost.items() if k != "runs"}, indent=1))
 

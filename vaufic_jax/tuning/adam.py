@@ -34,8 +34,9 @@ def training_loss(cfg: TunerConfig, base: controller.ControllerParams | None = N
     """The training loss of `cfg` for one environment (`loss.make_loss_fn`)."""
     base = controller.make_params() if base is None else base
     config = train_config(
-        cfg.duration_s, cfg.temperature, cfg.vision, cfg.checkpoint, cfg.backprop_window_s
-    )
+        cfg.duration_s, cfg.temperature, cfg.vision, cfg.checkpoint, cfg.backprop_window_s,
+        cfg.contact,
+    )  # fmt: skip
     return make_loss_fn(train_model(), config, cfg.loss, base)
 
 

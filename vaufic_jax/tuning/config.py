@@ -7,6 +7,7 @@ import dataclasses
 import math
 from typing import Any
 
+from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.controller import ControllerParams
 from vaufic_jax.tuning.gradients import AGGREGATES, DEFAULT_TRUNCATE_S, EstimatorConfig
 from vaufic_jax.tuning.loss import LossConfig
@@ -48,6 +49,8 @@ class TunerConfig:
     clip_factor: float | None = 3.0  # aggregate="clip": x the batch median norm
     temperature: float = 0.05  # smooth-law width
     vision: str = "jax"
+    contact: str = "smooth"  # training rollouts' contact model (vaufic_jax.contact)
+    eval_contact: str | None = None  # held-out evaluation's (None: the loop's default)
     checkpoint: bool = True
     truncate_s: float | None = None  # truncated backprop window [s] (None: full horizon)
     estimator: EstimatorConfig = EstimatorConfig()
@@ -82,6 +85,9 @@ class TunerConfig:
             raise TuningError("learning_rate, temperature and duration_s must be > 0")
         if self.vision not in ("jax", "oracle", "none"):
             raise TuningError(f"vision must be jax, oracle or none, got {self.vision!r}")
+        for c in (self.contact, self.eval_contact):
+            if c is not None and c not in CONTACT_MODELS:
+                raise TuningError(f"contact must be one of {sorted(CONTACT_MODELS)}, got {c!r}")
         if self.population < 0 or self.population == 1:
             raise TuningError(f"population must be 0 (default) or >= 2, got {self.population}")
         if not (self.sigma0 > 0 and self.bound_penalty >= 0):

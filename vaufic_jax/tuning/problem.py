@@ -4,6 +4,11 @@
   exact law for every evaluation. Physics: `solver_iterations=1` during training (MJX's
   solver iterates in a `while_loop`, which reverse mode cannot go through); the scene's
   normal iterations for evaluation.
+- Contact: training rolls out with `TunerConfig.contact` ("smooth" by default: the
+  differentiable pad-surface penalty contact of `vaufic_jax.contact`, no MJX collision in
+  the graph); held-out evaluation with `TunerConfig.eval_contact` (None: the loop's
+  default, MuJoCo's constraint contact), so the tuned gains are judged under the contact
+  they were not trained on.
 - Horizon: 12 s of simulated time per training rollout by default (`TunerConfig`), 20 s for
   evaluation. With Table I's rho_align(0) = 0 and rho_min = 0.001, rho_align rises
   logistically and the tool does not wipe for the first ~5 s: on two training curvatures
@@ -68,13 +73,17 @@ def train_config(
     vision: str = "jax",
     checkpoint: bool = True,
     truncate_s: float | None = None,
+    contact: str | None = None,
 ) -> rollout.LoopConfig:
     """Loop configuration of a training rollout: smooth law, checkpointed steps, backprop
-    truncated every `truncate_s` (None: the full horizon)."""
+    truncated every `truncate_s` (None: the full horizon), `contact` model (None: the
+    loop's default)."""
     opts = ControllerOptions(smoothing=Smoothing(enabled=True, temperature=temperature))
     config = rollout.LoopConfig(
         duration_s=duration_s, vision=vision, checkpoint=checkpoint, options=opts
     )
+    if contact is not None:
+        config = config.replace(contact=contact)
     if truncate_s is not None:
         steps = round(truncate_s / config.dt_s)
         config = config.replace(truncate_steps=steps - steps % config.record_every)
@@ -86,9 +95,12 @@ def train_model() -> Any:
     return rollout.put_model(robot.load_model(solver_iterations=1))
 
 
-def eval_config(duration_s: float = 20.0, vision: str = "jax") -> rollout.LoopConfig:
-    """The exact law (default options) for evaluation."""
-    return rollout.LoopConfig(duration_s=duration_s, vision=vision).validate()
+def eval_config(
+    duration_s: float = 20.0, vision: str = "jax", contact: str | None = None
+) -> rollout.LoopConfig:
+    """The exact law (default options) for evaluation; `contact` None: the loop's default."""
+    config = rollout.LoopConfig(duration_s=duration_s, vision=vision)
+    return (config if contact is None else config.replace(contact=contact)).validate()
 
 
 def make_rollout_batch(model: Any, config: rollout.LoopConfig, policy=None) -> Callable:
