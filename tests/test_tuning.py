@@ -158,9 +158,16 @@ def _numpy_terms(tr, cfg, S_ti_min, S_tf_min):
         np.maximum(S_ti_min + cfg.tank_margin_j - t["S_ti_j"], 0) ** 2
         + np.maximum(S_tf_min + cfg.tank_margin_j - t["S_tf_j"], 0) ** 2
     )
+    ts, f_true_z = t["t_s"], t["f_true_ee"][:, 2]
+    t_first = ts[first] if c.any() else np.inf
+    settled = ts >= t_first + cfg.settle_s
+    window = (ts >= t_first) & (ts < t_first + cfg.settle_s)
     return dict(
-        force=force, motion=motion, path=path, alignment=alignment, contact=lost.mean(), tank=tank
-    )
+        force=force, motion=motion, path=path, alignment=alignment, contact=lost.mean(), tank=tank,
+        force_settled=np.mean((t["f_ext_ee"][settled, 2] - target[settled]) ** 2),
+        force_true_settled=np.mean((f_true_z[settled] - target[settled]) ** 2),
+        impact=f_true_z[window].max(),
+    )  # fmt: skip
 
 
 @pytest.mark.parametrize("force_target", ["rho_frc", "f_d"])
@@ -168,16 +175,71 @@ def test_loss_terms_match_numpy_reference(force_target):
     rng = np.random.default_rng(SEED)
     tr = _synthetic_traj(rng)
     params = controller.make_params()
-    cfg = tuning.LossConfig(force_target=force_target)
+    cfg = tuning.LossConfig(force_target=force_target, force_settled=2.0, impact=0.5)
     got = jax.jit(lambda t: tuning.loss_terms(t, params, cfg))(tr)
     ref = _numpy_terms(tr, cfg, float(params.S_ti_min_j), float(params.S_tf_min_j))
     assert ref["tank"] > 0 and ref["alignment"] > 0  # the synthetic data exercises each term
+    assert 0 < np.sum(np.asarray(tr.t_s) >= np.asarray(tr.t_s)[5] + cfg.settle_s) < len(tr.t_s)
     for k in tuning.LossConfig.TERMS:
         np.testing.assert_allclose(float(got[k]), ref[k], rtol=LOSS_RTOL, err_msg=k)
     total = tuning.weighted(got, cfg)
     np.testing.assert_allclose(
         float(total), sum(getattr(cfg, k) * ref[k] for k in ref), rtol=LOSS_RTOL
     )
+
+
+def test_settled_force_and_impact_terms_on_a_known_contact():
+    """Contact from t = 0.5 s with a 40 N impact at 0.6 s, then 15 N true force against a
+    15 N target, the observer reading 1 N high after 1.0 s (= first contact + 0.5 s)."""
+    rng = np.random.default_rng(SEED)
+    tr = _synthetic_traj(rng, n=60)  # t = 0.009 + 0.05 k
+    t = np.asarray(tr.t_s)
+    f_true = np.where(t >= 0.5, 15.0, 0.0)
+    f_true[np.argmin(np.abs(t - 0.6))] = 40.0
+    f_ext = np.where(t >= 1.0, 16.0, 5.0)
+    tr = dataclasses.replace(
+        tr,
+        f_true_ee=jnp.zeros((60, 6)).at[:, 2].set(f_true),
+        f_ext_ee=jnp.zeros((60, 6)).at[:, 2].set(f_ext),
+        rho_frc=jnp.ones(60), in_contact=jnp.asarray(f_true > 0.5),
+    )  # fmt: skip
+    terms = tuning.loss_terms(tr, controller.make_params(), tuning.LossConfig())
+    np.testing.assert_allclose(float(terms["force_settled"]), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(float(terms["force_true_settled"]), 0.0, atol=1e-6)
+    np.testing.assert_allclose(float(terms["impact"]), 40.0, rtol=1e-6)
+    g = jax.grad(lambda f: tuning.loss_terms(
+        dataclasses.replace(tr, f_true_ee=tr.f_true_ee.at[:, 2].set(f)),
+        controller.make_params(), tuning.LossConfig())["impact"])(jnp.asarray(f_true))  # fmt: skip
+    assert float(jnp.sum(g)) == 1.0 and float(g[np.argmax(f_true)]) == 1.0  # the peak's
+    # the default objective is unchanged: the new terms weigh 0
+    assert all(getattr(tuning.LossConfig(), k) == 0 for k in ("force_settled", "impact"))
+
+
+def test_heldout_settled_metrics_agree_with_the_loss_terms():
+    rng = np.random.default_rng(SEED)
+    tr = _synthetic_traj(rng, n=80)
+    cfg = tuning.LossConfig()
+    terms = tuning.loss_terms(tr, controller.make_params(), cfg)
+    m = tuning.settled_metrics(jax.tree.map(np.asarray, tr), cfg.settle_s)
+    np.testing.assert_allclose(m["force_rmse_settled_n"] ** 2, terms["force_settled"], rtol=1e-5)
+    np.testing.assert_allclose(
+        m["force_true_rmse_settled_n"] ** 2, terms["force_true_settled"], rtol=1e-5
+    )
+    np.testing.assert_allclose(m["impact_peak_n"], terms["impact"], rtol=1e-6)
+
+
+def test_goals_compare_means_against_table1():
+    def ev(**means):
+        return {"summary": {k: {"mean": v} for k, v in means.items()}}
+
+    keys = (*tuning.GOALS, *tuning.NO_LOWER)
+    base = ev(**{k: 10.0 for k in keys})
+    better = ev(**{k: (11.0 if k in tuning.NO_LOWER else 6.0) for k in keys})
+    g = tuning.goals(base, better)
+    assert g["all_met"] and g["force_rmse_settled_n"]["relative_change"] == pytest.approx(-0.4)
+    worse = ev(**{**{k: 10.0 for k in keys}, "motion_mae_x_mm": 7.5})  # only -25 %
+    g = tuning.goals(base, worse)
+    assert not g["all_met"] and not g["motion_mae_x_mm"]["met"] and g["impact_peak_n"]["met"]
 
 
 def test_path_term_zero_when_wiping_and_large_when_standing_still():

@@ -26,6 +26,7 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 import jax
 
 from vaufic_jax import controller, plots, report, tuning
+from vaufic_jax.contact import CONTACT_MODELS
 
 
 def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
@@ -49,6 +50,10 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap.add_argument("--sigma0", type=float, default=d.sigma0, help="CMA-ES step, log space")
     ap.add_argument("--temperature", type=float, default=d.temperature, help="smooth-law width")
     ap.add_argument("--vision", default=d.vision, choices=["jax", "oracle", "none"])
+    ap.add_argument("--contact", default=d.contact, choices=sorted(CONTACT_MODELS),
+                    help="training rollouts' contact model")  # fmt: skip
+    ap.add_argument("--eval-contact", default=d.eval_contact, choices=sorted(CONTACT_MODELS),
+                    help="held-out evaluation's contact model (default: the loop's)")  # fmt: skip
     ap.add_argument("--no-checkpoint", action="store_true", help="no jax.checkpoint per step")
     ap.add_argument("--truncate", type=float, default=d.truncate_s,
                     help="truncated backprop window, s (0: full horizon)")  # fmt: skip
@@ -69,7 +74,8 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
         names=names, method=a.method, steps=a.steps, n_train=a.n_train, train_seed=a.train_seed,
         duration_s=a.duration, learning_rate=a.lr, aggregate=a.aggregate,
         clip_factor=a.clip_factor or None, seed=a.seed, population=a.population,
-        sigma0=a.sigma0, temperature=a.temperature, vision=a.vision,
+        sigma0=a.sigma0, temperature=a.temperature, vision=a.vision, contact=a.contact,
+        eval_contact=a.eval_contact,
         checkpoint=not a.no_checkpoint, truncate_s=a.truncate or None, loss=loss,
         n_heldout=a.n_heldout, heldout_seed=a.heldout_seed, eval_duration_s=a.eval_duration,
     ).validate()  # fmt: skip
@@ -110,10 +116,10 @@ def main() -> None:
         summary["heldout"] = ho = tuning.compare(cfg, table1, res.best_params)
         summary["heldout"]["wall_s"] = time.perf_counter() - t1
         plots.plot_heldout(ho, ("table1", "tuned"), a.out / "heldout.png", cfg.eval_duration_s)
-        for k in ("force_mae_n", "motion_mae_y_mm", "alignment_mean_deg", "loss"):
-            t, u = (ho[n]["summary"][k] for n in ("table1", "tuned"))
-            print(f"{k:22s} table1 {t['mean']:.4g} +- {t['std']:.3g}   "
-                  f"tuned {u['mean']:.4g} +- {u['std']:.3g}")  # fmt: skip
+        for k, g in ho["goals"].items():
+            if isinstance(g, dict) and g["met"] is not None:
+                print(f"{k:26s} table1 {g['table1']:8.4g}  tuned {g['tuned']:8.4g}  "
+                      f"goal {g['goal']}: {'met' if g['met'] else 'missed'}")  # fmt: skip
     summary["wall_s"] = time.perf_counter() - t0
     (a.out / "summary.json").write_text(json.dumps(summary, indent=1, default=_default))
     print(f"{summary['wall_s']:.0f} s in all; wrote {a.out}/summary.json, loss.png"

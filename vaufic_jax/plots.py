@@ -97,6 +97,9 @@ def plot_panels(traj, params: ControllerParams, path: pathlib.Path, title: str =
 # Tuning (vaufic_jax.tuning)
 
 HELDOUT_METRICS = (
+    ("force_rmse_settled_n", "force RMSE, 0.5 s after contact [N]"),
+    ("force_true_rmse_settled_n", "true force RMSE, 0.5 s after contact [N]"),
+    ("impact_peak_n", "first-contact peak [N]"),
     ("force_mae_n", "force MAE [N]"),
     ("force_true_mae_n", "true force MAE [N]"),
     ("motion_mae_x_mm", "motion MAE x [mm]"),

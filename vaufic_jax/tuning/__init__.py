@@ -39,7 +39,17 @@ from vaufic_jax.tuning.gradients import (
     randomized_smoothing,
     zeroth_order,
 )
-from vaufic_jax.tuning.heldout import compare, evaluate, heldout, paired, spread
+from vaufic_jax.tuning.heldout import (
+    GOALS,
+    NO_LOWER,
+    compare,
+    evaluate,
+    goals,
+    heldout,
+    paired,
+    settled_metrics,
+    spread,
+)
 from vaufic_jax.tuning.loss import LossConfig, loss_terms, make_loss_fn, weighted
 from vaufic_jax.tuning.params import (
     BOUNDS,
@@ -72,7 +82,9 @@ __all__ = [
     "ESTIMATORS",
     "ESTIMATOR_FNS",
     "FORCE_NAMES",
+    "GOALS",
     "METHODS",
+    "NO_LOWER",
     "Estimate",
     "EstimatorConfig",
     "LossConfig",
@@ -91,6 +103,7 @@ __all__ = [
     "first_order",
     "flatten_theta",
     "from_params",
+    "goals",
     "heldout",
     "load_checkpoint",
     "load_params",
@@ -108,6 +121,7 @@ __all__ = [
     "randomized_smoothing",
     "save_checkpoint",
     "scenes_from_seed",
+    "settled_metrics",
     "spread",
     "to_params",
     "train_config",

@@ -3,7 +3,9 @@
     heldout(cfg, {"table1": p0, "tuned": p1}) -> {name: evaluate(...)}, paired(before, after)
 
 Metrics per environment are `metrics.trajectory_metrics` (the batch evaluation's names,
-flattened: `motion_mae_x_mm`, ...) plus the loss terms (`loss_<term>`) and the loss.
+flattened: `motion_mae_x_mm`, ...), the settled-force and impact metrics of issue 13
+(`settled_metrics`: force_rmse_settled_n, force_true_rmse_settled_n, impact_peak_n), the
+loss terms (`loss_<term>`) and the loss.
 """
 
 from __future__ import annotations
@@ -42,6 +44,31 @@ def _scalar_metrics(m: dict[str, Any]) -> dict[str, float]:
     return out
 
 
+def settled_metrics(traj: Any, settle_s: float = 0.5) -> dict[str, float]:
+    """One environment's force tracking once the first contact has settled (numpy):
+    force_rmse_settled_n / force_true_rmse_settled_n, the RMSE of the observer's / the true
+    f_z (ee frame) against rho_frc f_d z from `settle_s` after the first contact on, and
+    impact_peak_n, the largest true f_z within `settle_s` of the first contact (recorded
+    samples). nan where there is no contact (or nothing after the window)."""
+    t = np.asarray(traj.t_s)
+    contact = np.asarray(traj.in_contact).astype(bool)
+    nan = float("nan")
+    if not contact.any():
+        return {"force_rmse_settled_n": nan, "force_true_rmse_settled_n": nan,
+                "impact_peak_n": nan}  # fmt: skip
+    t_first = t[np.argmax(contact)]
+    target = np.asarray(traj.rho_frc) * np.asarray(traj.f_d_ee)[:, 2]
+    f_obs, f_true = np.asarray(traj.f_ext_ee)[:, 2], np.asarray(traj.f_true_ee)[:, 2]
+    after = t >= t_first + settle_s
+    window = (t >= t_first) & (t < t_first + settle_s)
+    rmse = lambda e: float(np.sqrt(np.mean(e[after] ** 2))) if after.any() else nan  # noqa: E731
+    return {
+        "force_rmse_settled_n": rmse(f_obs - target),
+        "force_true_rmse_settled_n": rmse(f_true - target),
+        "impact_peak_n": float(f_true[window].max()),
+    }
+
+
 def spread(values: Sequence[float]) -> dict[str, float]:
     """mean, std, median, min, max of the finite values (and how many were finite)."""
     v = np.asarray(values, float)
@@ -74,7 +101,9 @@ def evaluate(
     n = traj.failed.shape[0]
     per_env = []
     for i in range(n):
-        m = _scalar_metrics(metrics.trajectory_metrics(jax.tree.map(lambda a, i=i: a[i], traj)))
+        tr_i = jax.tree.map(lambda a, i=i: a[i], traj)
+        m = _scalar_metrics(metrics.trajectory_metrics(tr_i))
+        m.update(settled_metrics(tr_i, loss_cfg.settle_s))
         for k, v in terms.items():
             m[f"loss_{k}"] = float(v[i])
         m["loss"] = float(weighted({k: v[i] for k, v in terms.items()}, loss_cfg))
@@ -84,17 +113,27 @@ def evaluate(
 
 
 def heldout(
-    cfg: TunerConfig, candidates: dict[str, ControllerParams], *, vision: str | None = None
+    cfg: TunerConfig,
+    candidates: dict[str, ControllerParams],
+    *,
+    vision: str | None = None,
+    contact: str | None = None,
 ) -> dict[str, Any]:
     """Each candidate on `cfg.n_heldout` held-out curvatures (seed `cfg.heldout_seed`) for
-    `cfg.eval_duration_s` with the exact law and the scene's solver iterations:
-    {name: evaluate(...)} plus the kinds and the compile / run times."""
+    `cfg.eval_duration_s` with the exact law, the scene's solver iterations and the contact
+    model `contact` (None: `cfg.eval_contact`, whose None is the loop's default):
+    {name: evaluate(...)} plus the kinds, the contact model and the compile / run times."""
     scenes, keys, kinds = scenes_from_seed(cfg.heldout_seed, cfg.n_heldout)
     model = rollout.put_model(robot.load_model())
-    fn = make_rollout_batch(model, eval_config(cfg.eval_duration_s, vision or cfg.vision))
+    config = eval_config(cfg.eval_duration_s, vision or cfg.vision, contact or cfg.eval_contact)
+    fn = make_rollout_batch(model, config)
     t0 = time.perf_counter()
     compiled = fn.lower(next(iter(candidates.values())), scenes, keys).compile()
-    out: dict[str, Any] = {"kinds": list(kinds), "compile_s": time.perf_counter() - t0}
+    out: dict[str, Any] = {
+        "kinds": list(kinds),
+        "contact": config.contact,
+        "compile_s": time.perf_counter() - t0,
+    }
     for name, params in candidates.items():
         t1 = time.perf_counter()
         out[name] = evaluate(params, scenes, keys, compiled, cfg.loss)
@@ -114,6 +153,38 @@ def paired(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
+# Issue 13's goals on held-out curvatures (20 s, exact law): the relative change of the mean,
+# tuned against Table I, at most this much (lower is better), or, for the tank minima, no
+# lower than Table I's (higher is better: the margin to S_min).
+GOALS: dict[str, float] = {
+    "force_rmse_settled_n": -0.30,
+    "force_true_rmse_settled_n": -0.30,
+    "motion_mae_x_mm": -0.30,
+    "motion_mae_y_mm": -0.30,
+    "impact_peak_n": 0.0,
+    "alignment_mean_deg": 0.0,
+    "contact_loss_fraction": 0.0,
+}
+NO_LOWER = ("tank_impedance_min_j", "tank_force_min_j")
+
+
+def goals(table1: dict[str, Any], tuned: dict[str, Any]) -> dict[str, Any]:
+    """Per goal metric: Table I's and the tuned mean, the relative change, the goal and
+    whether it is met (`evaluate` outputs on the same environments)."""
+    out = {}
+    for k in (*GOALS, *NO_LOWER):
+        a, b = table1["summary"][k]["mean"], tuned["summary"][k]["mean"]
+        if a is None or b is None:
+            out[k] = {"table1": a, "tuned": b, "met": None}
+            continue
+        rel = (b - a) / abs(a) if a else float("inf") if b > a else 0.0
+        met = b >= a if k in NO_LOWER else rel <= GOALS[k]
+        goal = "no lower" if k in NO_LOWER else GOALS[k]
+        out[k] = {"table1": a, "tuned": b, "relative_change": rel, "goal": goal, "met": met}
+    out["all_met"] = all(v["met"] for v in out.values() if isinstance(v, dict))
+    return out
+
+
 def compare(
     cfg: TunerConfig, table1: ControllerParams, tuned: ControllerParams, **kw: Any
 ) -> dict[str, Any]:
@@ -123,10 +194,12 @@ def compare(
     ho = heldout(cfg, {"table1": table1, "tuned": tuned}, **kw)
     return {
         "kinds": ho["kinds"],
+        "contact": ho["contact"],
         "compile_s": ho["compile_s"],
         **{
             k: {"summary": ho[k]["summary"], "per_env": ho[k]["per_env"], "wall_s": ho[k]["wall_s"]}
             for k in ("table1", "tuned")
         },
         "tuned_minus_table1": paired(ho["table1"], ho["tuned"]),
+        "goals": goals(ho["table1"], ho["tuned"]),
     }

@@ -25,10 +25,20 @@ Terms (per environment; `LossConfig` holds the weights):
     contact    after the first contact, mean sigmoid((f_min - f_true z) / width): the soft
                fraction of time out of contact (f_min = 0.5 N, width 0.5 N) [-]
     tank       mean relu(S_min + margin - S)^2 over both tanks [J^2]: tank depletion
+    force_settled       MSE of f_ext_ee z against the same target, from `settle_s` (0.5 s)
+                        after the first contact on [N^2]: the tracking error once the
+                        impact has passed (its root is the held-out force_rmse_settled_n)
+    force_true_settled  the same with the true contact force f_true_ee z [N^2]
+                        (force_true_rmse_settled_n)
+    impact     the peak true normal force f_true_ee z within `settle_s` of the first
+               contact [N] (impact_peak_n; the recorded samples, every record_every steps)
+The first-contact time is read from the trajectory's contact mask (stop-gradient), so the
+windows move with the gains but are not differentiated through.
 Default weights make each term ~1 at a "bad but plausible" level: force 1 per N^2 (1 N RMS),
 motion 0.01 per mm^2 (10 mm RMS), path 0.01 per (mm/s)^2 (10 mm/s RMS; standing still costs
 64), alignment 0.1 per deg^2 (~3 deg), contact 10 (10 % of the time out of contact), tank 10
-per J^2 (0.3 J below the margin).
+per J^2 (0.3 J below the margin). force_settled, force_true_settled and impact weigh 0 by
+default (the issue-7 objective, unchanged); `--weights` turns them on.
 """
 
 from __future__ import annotations
@@ -57,13 +67,20 @@ class LossConfig:
     alignment: float = 0.1  # per deg^2
     contact: float = 10.0  # per unit fraction of time out of contact
     tank: float = 10.0  # per J^2
+    force_settled: float = 0.0  # per N^2, observer, from settle_s after the first contact
+    force_true_settled: float = 0.0  # per N^2, true contact force, same window
+    impact: float = 0.0  # per N of the first-contact peak of the true normal force
     force_target: str = "rho_frc"  # "rho_frc" (the paper's metric) or "f_d"
     contact_force_n: float = 0.5  # f_min of the contact-loss sigmoid (= rollout.CONTACT_FORCE_N)
     contact_width_n: float = 0.5  # width of the sigmoid
     tank_margin_j: float = 0.5  # penalty starts at S_min + margin
     path_window: int = 10  # recorded samples over which the path velocity is taken
+    settle_s: float = 0.5  # the impact window after the first contact [s]
 
-    TERMS = ("force", "motion", "path", "alignment", "contact", "tank")
+    TERMS = (
+        "force", "motion", "path", "alignment", "contact", "tank",
+        "force_settled", "force_true_settled", "impact",
+    )  # fmt: skip
 
     def validate(self) -> LossConfig:
         for t in self.TERMS:
@@ -76,6 +93,8 @@ class LossConfig:
             raise TuningError("contact_width_n must be > 0 and tank_margin_j >= 0")
         if self.path_window < 1:
             raise TuningError(f"path_window must be >= 1 sample, got {self.path_window}")
+        if not self.settle_s >= 0:
+            raise TuningError(f"settle_s must be >= 0, got {self.settle_s}")
         return self
 
     @classmethod
@@ -136,6 +155,16 @@ def loss_terms(
     out = jax.nn.sigmoid((cfg.contact_force_n - traj.f_true_ee[:, 2]) / cfg.contact_width_n)
     contact_loss = jnp.sum(after * out) / jnp.sum(after)
 
+    # After the first contact: the settled window and the impact window.
+    any_contact = jnp.any(contact > 0)
+    t_first = jnp.where(any_contact, traj.t_s[jnp.argmax(contact)], jnp.inf)
+    settled = jax.lax.stop_gradient((traj.t_s >= t_first + cfg.settle_s).astype(fz.dtype))
+    n_settled = jnp.maximum(jnp.sum(settled), 1.0)
+    force_settled = jnp.sum(settled * (fz - target) ** 2) / n_settled
+    force_true_settled = jnp.sum(settled * (traj.f_true_ee[:, 2] - target) ** 2) / n_settled
+    impact_window = (traj.t_s >= t_first) & (traj.t_s < t_first + cfg.settle_s)
+    impact = jnp.max(jnp.where(impact_window, traj.f_true_ee[:, 2], 0.0))
+
     relu2 = lambda x: jnp.maximum(x, 0.0) ** 2  # noqa: E731
     tank = jnp.mean(
         relu2(params.S_ti_min_j + cfg.tank_margin_j - traj.S_ti_j)
@@ -148,6 +177,9 @@ def loss_terms(
         "alignment": alignment,
         "contact": contact_loss,
         "tank": tank,
+        "force_settled": force_settled,
+        "force_true_settled": force_true_settled,
+        "impact": impact,
     }
 
 
