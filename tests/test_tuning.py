@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vaufic_jax import controller, rollout, tuning
+from vaufic_jax import controller, metrics, rollout, tuning
 from vaufic_jax.policy import paper_policy
 
 SEED = 0
@@ -215,12 +215,12 @@ def test_settled_force_and_impact_terms_on_a_known_contact():
     assert all(getattr(tuning.LossConfig(), k) == 0 for k in ("force_settled", "impact"))
 
 
-def test_heldout_settled_metrics_agree_with_the_loss_terms():
+def test_settled_loss_terms_agree_with_the_batch_metrics():
     rng = np.random.default_rng(SEED)
     tr = _synthetic_traj(rng, n=80)
     cfg = tuning.LossConfig()
     terms = tuning.loss_terms(tr, controller.make_params(), cfg)
-    m = tuning.settled_metrics(jax.tree.map(np.asarray, tr), cfg.settle_s)
+    m = metrics.trajectory_metrics(jax.tree.map(np.asarray, tr))  # the batch metrics' names
     np.testing.assert_allclose(m["force_rmse_settled_n"] ** 2, terms["force_settled"], rtol=1e-5)
     np.testing.assert_allclose(
         m["force_true_rmse_settled_n"] ** 2, terms["force_true_settled"], rtol=1e-5

@@ -47,7 +47,6 @@ from vaufic_jax.tuning.heldout import (
     goals,
     heldout,
     paired,
-    settled_metrics,
     spread,
 )
 from vaufic_jax.tuning.loss import LossConfig, loss_terms, make_loss_fn, weighted
@@ -121,7 +120,6 @@ __all__ = [
     "randomized_smoothing",
     "save_checkpoint",
     "scenes_from_seed",
-    "settled_metrics",
     "spread",
     "to_params",
     "train_config",

@@ -3,9 +3,8 @@
     heldout(cfg, {"table1": p0, "tuned": p1}) -> {name: evaluate(...)}, paired(before, after)
 
 Metrics per environment are `metrics.trajectory_metrics` (the batch evaluation's names,
-flattened: `motion_mae_x_mm`, ...), the settled-force and impact metrics of issue 13
-(`settled_metrics`: force_rmse_settled_n, force_true_rmse_settled_n, impact_peak_n), the
-loss terms (`loss_<term>`) and the loss.
+flattened: `motion_mae_x_mm`, `force_rmse_settled_n`, `impact_peak_n`, ...), the loss terms
+(`loss_<term>`) and the loss.
 """
 
 from __future__ import annotations
@@ -31,6 +30,10 @@ def _scalar_metrics(m: dict[str, Any]) -> dict[str, float]:
         "force_mae_n": f(m["force_mae_n"]),
         "force_rmse_n": f(m["force_rmse_n"]),
         "force_true_mae_n": f(m["force_true_mae_n"]),
+        "force_rmse_settled_n": f(m["force_rmse_settled_n"]),
+        "force_true_rmse_settled_n": f(m["force_true_rmse_settled_n"]),
+        "force_true_min_settled_n": f(m["force_true_min_settled_n"]),
+        "impact_peak_n": f(m["impact_peak_n"]),
         "alignment_mean_deg": f(m["alignment_error_deg"]["mean"]),
         "alignment_max_deg": f(m["alignment_error_deg"]["max"]),
         "contact_loss_fraction": f(m["contact_loss_fraction"]),
@@ -42,31 +45,6 @@ def _scalar_metrics(m: dict[str, Any]) -> dict[str, float]:
         out[f"motion_mae_{ax}_mm"] = f(m["motion_mae_mm"][i])
         out[f"motion_rmse_{ax}_mm"] = f(m["motion_rmse_mm"][i])
     return out
-
-
-def settled_metrics(traj: Any, settle_s: float = 0.5) -> dict[str, float]:
-    """One environment's force tracking once the first contact has settled (numpy):
-    force_rmse_settled_n / force_true_rmse_settled_n, the RMSE of the observer's / the true
-    f_z (ee frame) against rho_frc f_d z from `settle_s` after the first contact on, and
-    impact_peak_n, the largest true f_z within `settle_s` of the first contact (recorded
-    samples). nan where there is no contact (or nothing after the window)."""
-    t = np.asarray(traj.t_s)
-    contact = np.asarray(traj.in_contact).astype(bool)
-    nan = float("nan")
-    if not contact.any():
-        return {"force_rmse_settled_n": nan, "force_true_rmse_settled_n": nan,
-                "impact_peak_n": nan}  # fmt: skip
-    t_first = t[np.argmax(contact)]
-    target = np.asarray(traj.rho_frc) * np.asarray(traj.f_d_ee)[:, 2]
-    f_obs, f_true = np.asarray(traj.f_ext_ee)[:, 2], np.asarray(traj.f_true_ee)[:, 2]
-    after = t >= t_first + settle_s
-    window = (t >= t_first) & (t < t_first + settle_s)
-    rmse = lambda e: float(np.sqrt(np.mean(e[after] ** 2))) if after.any() else nan  # noqa: E731
-    return {
-        "force_rmse_settled_n": rmse(f_obs - target),
-        "force_true_rmse_settled_n": rmse(f_true - target),
-        "impact_peak_n": float(f_true[window].max()),
-    }
 
 
 def spread(values: Sequence[float]) -> dict[str, float]:
@@ -101,9 +79,7 @@ def evaluate(
     n = traj.failed.shape[0]
     per_env = []
     for i in range(n):
-        tr_i = jax.tree.map(lambda a, i=i: a[i], traj)
-        m = _scalar_metrics(metrics.trajectory_metrics(tr_i))
-        m.update(settled_metrics(tr_i, loss_cfg.settle_s))
+        m = _scalar_metrics(metrics.trajectory_metrics(jax.tree.map(lambda a, i=i: a[i], traj)))
         for k, v in terms.items():
             m[f"loss_{k}"] = float(v[i])
         m["loss"] = float(weighted({k: v[i] for k, v in terms.items()}, loss_cfg))

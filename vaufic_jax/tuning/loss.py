@@ -27,7 +27,7 @@ Terms (per environment; `LossConfig` holds the weights):
     tank       mean relu(S_min + margin - S)^2 over both tanks [J^2]: tank depletion
     force_settled       MSE of f_ext_ee z against the same target, from `settle_s` (0.5 s)
                         after the first contact on [N^2]: the tracking error once the
-                        impact has passed (its root is the held-out force_rmse_settled_n)
+                        impact has passed (its root is metrics' force_rmse_settled_n)
     force_true_settled  the same with the true contact force f_true_ee z [N^2]
                         (force_true_rmse_settled_n)
     impact     the peak true normal force f_true_ee z within `settle_s` of the first
@@ -51,7 +51,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from vaufic_jax import rollout
+from vaufic_jax import metrics, rollout
 from vaufic_jax.controller import ControllerParams
 from vaufic_jax.policy import WipingPolicy, paper_policy
 from vaufic_jax.tuning.params import Theta, TuningError, to_params
@@ -75,7 +75,7 @@ class LossConfig:
     contact_width_n: float = 0.5  # width of the sigmoid
     tank_margin_j: float = 0.5  # penalty starts at S_min + margin
     path_window: int = 10  # recorded samples over which the path velocity is taken
-    settle_s: float = 0.5  # the impact window after the first contact [s]
+    settle_s: float = metrics.SETTLE_S  # the impact window after the first contact [s]
 
     TERMS = (
         "force", "motion", "path", "alignment", "contact", "tank",
