@@ -2,6 +2,7 @@
 of the whole loop, or CMA-ES (evosax) with the population vmapped through the loop.
 
     python tuning/optimize_gains.py --out results/tuning [--method adam|cmaes] [--resume]
+    python tuning/optimize_gains.py --out /tmp/quick --quick      # the pipeline, minutes
 
 Trains on sampled curvatures (smooth law, 1 solver iteration, checkpointed steps; see
 `vaufic_jax.tuning`), then evaluates Table I and the tuned gains (the training step or
@@ -18,6 +19,7 @@ import argparse
 import dataclasses
 import json
 import pathlib
+import sys
 import time
 
 import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
@@ -28,11 +30,18 @@ import jax
 from vaufic_jax import controller, plots, report, tuning
 from vaufic_jax.contact import CONTACT_MODELS
 
+# --quick: the whole pipeline in a few minutes on a 2-core CPU (a demonstration, not a
+# tuning: 3 s horizons see only the contact transient, rho_align barely rises).
+QUICK = dict(n_train=2, duration=3.0, steps=4, n_heldout=2, eval_duration=5.0)
+
 
 def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     d = tuning.TunerConfig()
     ap.add_argument("--out", type=pathlib.Path, required=True)
+    ap.add_argument("--quick", action="store_true",
+                    help="defaults " + ", ".join(f"--{k.replace('_', '-')} {v}"
+                                                 for k, v in QUICK.items()))  # fmt: skip
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint")
     ap.add_argument("--method", default=d.method, choices=tuning.METHODS)
     ap.add_argument("--steps", type=int, default=d.steps, help="adam steps / CMA-ES generations")
@@ -64,6 +73,8 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap.add_argument("--heldout-seed", type=int, default=d.heldout_seed)
     ap.add_argument("--eval-duration", type=float, default=d.eval_duration_s)
     ap.add_argument("--jax-cache", type=pathlib.Path, help="persistent compilation cache dir")
+    if "--quick" in (sys.argv[1:] if argv is None else argv):
+        ap.set_defaults(**QUICK)  # explicit flags still win
     a = ap.parse_args(argv)
     loss = tuning.LossConfig()
     if a.loss_config:
