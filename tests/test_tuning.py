@@ -562,3 +562,20 @@ def test_cmaes_real_loop_end_to_end(tmp_path: pathlib.Path):
     doc = json.loads((tmp_path / "checkpoint" / "params.json").read_text())
     assert doc["step"] == 2 and doc["config"]["method"] == "cmaes"
     tuning.from_params(res.best_params, cfg.names)  # inside the box
+
+
+def test_optimize_gains_quick_defaults_and_overrides():
+    import importlib.util
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "tuning" / "optimize_gains.py"
+    spec = importlib.util.spec_from_file_location("optimize_gains", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    cfg, _ = mod.parse_config(["--out", "/tmp/x", "--quick", "--steps", "7"])
+    assert (cfg.n_train, cfg.duration_s, cfg.n_heldout, cfg.steps) == (2, 3.0, 2, 7)
+    cfg, _ = mod.parse_config(
+        ["--out", "/tmp/x", "--method", "cmaes", "--estimator", "alpha_order"]
+    )
+    assert cfg == tuning.TunerConfig(
+        method="cmaes", estimator=tuning.EstimatorConfig(name="alpha_order")
+    )

@@ -53,7 +53,29 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
                     help="how per-curvature gradients combine")  # fmt: skip
     ap.add_argument("--clip-factor", type=float, default=d.clip_factor,
                     help="per-env gradient clip, x the batch median norm (0: off)")  # fmt: skip
-    ap.add_argument("--seed", type=int, default=d.seed, help="the tuner's randomness (CMA-ES)")
+    ap.add_argument(
+        "--estimator",
+        default=d.estimator.name,
+        choices=tuning.ESTIMATORS,
+        help="adam's gradient estimator (vaufic_jax.tuning.gradients)",
+    )
+    ap.add_argument(
+        "--samples",
+        type=int,
+        default=d.estimator.samples,
+        help="K perturbed copies (randomized_smoothing, zeroth/alpha_order)",
+    )
+    ap.add_argument(
+        "--smoothing-sigma", type=float, default=d.estimator.sigma, help="their log-space std"
+    )
+    ap.add_argument(
+        "--bias-tol",
+        type=float,
+        default=d.estimator.bias_tol,
+        help="alpha_order: gamma / |zeroth-order mean|",
+    )
+    ap.add_argument("--seed", type=int, default=d.seed,
+                    help="the tuner's randomness (CMA-ES, sampled estimators)")  # fmt: skip
     ap.add_argument("--population", type=int, default=d.population,
                     help="CMA-ES candidates per generation (0: 4 + 3 ln n)")  # fmt: skip
     ap.add_argument("--sigma0", type=float, default=d.sigma0, help="CMA-ES step, log space")
@@ -81,10 +103,13 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
         loss = tuning.LossConfig.from_dict(json.loads(a.loss_config.read_text()))
     loss = loss.with_overrides(a.weights)
     names = tuning.DEFAULT_NAMES + (tuning.FORCE_NAMES if a.force_gains else ())
+    est = tuning.EstimatorConfig(
+        name=a.estimator, samples=a.samples, sigma=a.smoothing_sigma, bias_tol=a.bias_tol
+    )
     cfg = tuning.TunerConfig(
         names=names, method=a.method, steps=a.steps, n_train=a.n_train, train_seed=a.train_seed,
         duration_s=a.duration, learning_rate=a.lr, aggregate=a.aggregate,
-        clip_factor=a.clip_factor or None, seed=a.seed, population=a.population,
+        clip_factor=a.clip_factor or None, estimator=est, seed=a.seed, population=a.population,
         sigma0=a.sigma0, temperature=a.temperature, vision=a.vision, contact=a.contact,
         eval_contact=a.eval_contact,
         checkpoint=not a.no_checkpoint, truncate_s=a.truncate or None, loss=loss,
