@@ -10,8 +10,9 @@ sample):
                           w_i ~ N(0, I) in log space, vmapped (K + 1 rollouts with the
                           centre, whose value is reported): the gradient of the Gaussian-
                           smoothed loss E f(theta + sigma w), if f has no jumps
-    zeroth_order          (1/K) sum (f(theta + sigma w_i) - f(theta)) w_i / sigma, the same
-                          samples: unbiased for the smoothed loss's gradient, jumps included
+    zeroth_order          (1/K) sum (f(theta + sigma w_i) - f(theta)) w_i / sigma from K + 1
+                          forward rollouts (no backward pass): unbiased for the smoothed
+                          loss's gradient, jumps included
     alpha_order           alpha first-order + (1 - alpha) zeroth-order from the same K
                           samples (Suh, Simchowitz, Zhang, Tedrake, ICML 2022): alpha minimises
                           the blend's variance, alpha* = s0^2 / (s0^2 + s1^2) (s the samples'
@@ -107,9 +108,12 @@ def first_order(loss_fn: Callable, theta: Theta, key: jax.Array, cfg: EstimatorC
     return Estimate(value, grad, 1, aux, {})
 
 
-def _samples(loss_fn: Callable, theta: Theta, key: jax.Array, cfg: EstimatorConfig):
-    """Values (K + 1,), gradients (K + 1, d) at theta (index 0) and theta + sigma w_i, the
-    noise w (K, d), the samples kept (K,) bool, the centre's aux, unravel."""
+def _samples(
+    loss_fn: Callable, theta: Theta, key: jax.Array, cfg: EstimatorConfig, grad: bool = True
+):
+    """Values (K + 1,), gradients (K + 1, d) (None when grad is False: forward rollouts only)
+    at theta (index 0) and theta + sigma w_i, the noise w (K, d), the samples kept (K,)
+    bool, the centre's aux, unravel."""
     flat, unravel = ravel_pytree(theta)
     w = jax.random.normal(key, (cfg.samples, flat.size), flat.dtype)
     points = jnp.concatenate([flat[None], flat[None] + cfg.sigma * w])
@@ -117,8 +121,12 @@ def _samples(loss_fn: Callable, theta: Theta, key: jax.Array, cfg: EstimatorConf
     def f(x):
         return loss_fn(unravel(x))
 
-    (values, aux), grads = jax.vmap(jax.value_and_grad(f, has_aux=True))(points)
-    kept = jnp.isfinite(values[1:]) & jnp.all(jnp.isfinite(grads[1:]), axis=1)
+    if grad:
+        (values, aux), grads = jax.vmap(jax.value_and_grad(f, has_aux=True))(points)
+        kept = jnp.isfinite(values[1:]) & jnp.all(jnp.isfinite(grads[1:]), axis=1)
+    else:
+        (values, aux), grads = jax.vmap(f)(points), None
+        kept = jnp.isfinite(values[1:])
     centre_aux = jax.tree.map(lambda a: a[0], aux)
     return values, grads, w, kept, centre_aux, unravel
 
@@ -143,8 +151,9 @@ def randomized_smoothing(
 
 
 def zeroth_order(loss_fn: Callable, theta: Theta, key: jax.Array, cfg: EstimatorConfig) -> Estimate:
-    """Zeroth-order (Gaussian-smoothing) estimate from the same K samples."""
-    values, _, w, kept, aux, unravel = _samples(loss_fn, theta, key, cfg)
+    """Zeroth-order (Gaussian-smoothing) estimate from K + 1 forward rollouts (no
+    backward pass)."""
+    values, _, w, kept, aux, unravel = _samples(loss_fn, theta, key, cfg, grad=False)
     g = _masked_mean(_zeroth(values, w, kept, cfg.sigma), kept)
     return Estimate(values[0], unravel(g), cfg.samples + 1, aux, {"kept": jnp.sum(kept)})
 
