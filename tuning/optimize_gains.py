@@ -1,21 +1,25 @@
-"""Tune VA-UFIC's K_max, C_m and signal strengths by gradient descent through the MJX loop.
+"""Tune VA-UFIC's K_max, C_m and signal strengths through the MJX loop: adam on gradients
+of the whole loop, or CMA-ES (evosax) with the population vmapped through the loop.
 
-    python tuning/optimize_gains.py --out results/tuning [--steps 20] [--resume]
+    python tuning/optimize_gains.py --out results/tuning [--method adam|cmaes] [--resume]
+    python tuning/optimize_gains.py --out /tmp/quick --quick      # the pipeline, minutes
 
 Trains on sampled curvatures (smooth law, 1 solver iteration, checkpointed steps; see
-`vaufic_jax.tuning`), then evaluates Table I and the tuned gains (the training step of
-lowest loss) on held-out curvatures with the exact law for 20 s. Writes DIR/checkpoint/{params.json,state.npz} after every step,
-DIR/summary.json, DIR/loss.png and DIR/heldout.png.
+`vaufic_jax.tuning`), then evaluates Table I and the tuned gains (the training step or
+candidate of lowest loss) on held-out curvatures with the exact law for 20 s. Writes
+DIR/checkpoint/{params.json,state.npz} after every step (generation), DIR/summary.json,
+DIR/loss.png and DIR/heldout.png.
 
-Cost on a 2-core CPU (measured 2026-12-13): one training step on 4 curvatures x 12 s is
-~90 s after a ~4 min compile of the gradient graph; the held-out evaluation (8 curvatures x
-20 s, Table I and tuned) ~5 min. The default 20 steps take ~40 min in all.
+Cost on a 2-core CPU (measured 2026-12-13, adam): one training step on 4 curvatures x 12 s
+is ~90 s after a ~4 min compile of the gradient graph; the held-out evaluation (8
+curvatures x 20 s, Table I and tuned) ~5 min. The default 20 steps take ~40 min in all.
 """
 
 import argparse
 import dataclasses
 import json
 import pathlib
+import sys
 import time
 
 import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
@@ -23,15 +27,25 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 # isort: split
 import jax
 
-from vaufic_jax import controller, report, tuning
+from vaufic_jax import controller, plots, report, tuning
+from vaufic_jax.contact import CONTACT_MODELS
+from vaufic_jax.vision.modes import IN_LOOP_MODES
+
+# --quick: the whole pipeline in a few minutes on a 2-core CPU (a demonstration, not a
+# tuning: 3 s horizons see only the contact transient, rho_align barely rises).
+QUICK = dict(n_train=2, duration=3.0, steps=4, n_heldout=2, eval_duration=5.0)
 
 
 def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     d = tuning.TunerConfig()
     ap.add_argument("--out", type=pathlib.Path, required=True)
+    ap.add_argument("--quick", action="store_true",
+                    help="defaults " + ", ".join(f"--{k.replace('_', '-')} {v}"
+                                                 for k, v in QUICK.items()))  # fmt: skip
     ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint")
-    ap.add_argument("--steps", type=int, default=d.steps)
+    ap.add_argument("--method", default=d.method, choices=tuning.METHODS)
+    ap.add_argument("--steps", type=int, default=d.steps, help="adam steps / CMA-ES generations")
     ap.add_argument("--n-train", type=int, default=d.n_train)
     ap.add_argument("--train-seed", type=int, default=d.train_seed)
     ap.add_argument("--duration", type=float, default=d.duration_s, help="s per training rollout")
@@ -40,8 +54,38 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
                     help="how per-curvature gradients combine")  # fmt: skip
     ap.add_argument("--clip-factor", type=float, default=d.clip_factor,
                     help="per-env gradient clip, x the batch median norm (0: off)")  # fmt: skip
+    ap.add_argument(
+        "--estimator",
+        default=d.estimator.name,
+        choices=tuning.ESTIMATORS,
+        help="adam's gradient estimator (vaufic_jax.tuning.gradients)",
+    )
+    ap.add_argument(
+        "--samples",
+        type=int,
+        default=d.estimator.samples,
+        help="K perturbed copies (randomized_smoothing, zeroth/alpha_order)",
+    )
+    ap.add_argument(
+        "--smoothing-sigma", type=float, default=d.estimator.sigma, help="their log-space std"
+    )
+    ap.add_argument(
+        "--bias-tol",
+        type=float,
+        default=d.estimator.bias_tol,
+        help="alpha_order: gamma / |zeroth-order mean|",
+    )
+    ap.add_argument("--seed", type=int, default=d.seed,
+                    help="the tuner's randomness (CMA-ES, sampled estimators)")  # fmt: skip
+    ap.add_argument("--population", type=int, default=d.population,
+                    help="CMA-ES candidates per generation (0: 4 + 3 ln n)")  # fmt: skip
+    ap.add_argument("--sigma0", type=float, default=d.sigma0, help="CMA-ES step, log space")
     ap.add_argument("--temperature", type=float, default=d.temperature, help="smooth-law width")
-    ap.add_argument("--vision", default=d.vision, choices=["jax", "oracle", "none"])
+    ap.add_argument("--vision", default=d.vision, choices=IN_LOOP_MODES)
+    ap.add_argument("--contact", default=d.contact, choices=sorted(CONTACT_MODELS),
+                    help="training rollouts' contact model")  # fmt: skip
+    ap.add_argument("--eval-contact", default=d.eval_contact, choices=sorted(CONTACT_MODELS),
+                    help="held-out evaluation's contact model (default: the loop's)")  # fmt: skip
     ap.add_argument("--no-checkpoint", action="store_true", help="no jax.checkpoint per step")
     ap.add_argument("--truncate", type=float, default=d.truncate_s,
                     help="truncated backprop window, s (0: full horizon)")  # fmt: skip
@@ -52,19 +96,25 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap.add_argument("--heldout-seed", type=int, default=d.heldout_seed)
     ap.add_argument("--eval-duration", type=float, default=d.eval_duration_s)
     ap.add_argument("--jax-cache", type=pathlib.Path, help="persistent compilation cache dir")
+    if "--quick" in (sys.argv[1:] if argv is None else argv):
+        ap.set_defaults(**QUICK)  # explicit flags still win
     a = ap.parse_args(argv)
     loss = tuning.LossConfig()
     if a.loss_config:
         loss = tuning.LossConfig.from_dict(json.loads(a.loss_config.read_text()))
     loss = loss.with_overrides(a.weights)
     names = tuning.DEFAULT_NAMES + (tuning.FORCE_NAMES if a.force_gains else ())
+    est = tuning.EstimatorConfig(
+        name=a.estimator, samples=a.samples, sigma=a.smoothing_sigma, bias_tol=a.bias_tol
+    )
     cfg = tuning.TunerConfig(
-        names=names, steps=a.steps, n_train=a.n_train, train_seed=a.train_seed,
+        names=names, method=a.method, steps=a.steps, n_train=a.n_train, train_seed=a.train_seed,
         duration_s=a.duration, learning_rate=a.lr, aggregate=a.aggregate,
-        clip_factor=a.clip_factor or None,
-        temperature=a.temperature, vision=a.vision,
-        checkpoint=not a.no_checkpoint, truncate_s=a.truncate or None, loss=loss, n_heldout=a.n_heldout,
-        heldout_seed=a.heldout_seed, eval_duration_s=a.eval_duration,
+        clip_factor=a.clip_factor or None, estimator=est, seed=a.seed, population=a.population,
+        sigma0=a.sigma0, temperature=a.temperature, vision=a.vision, contact=a.contact,
+        eval_contact=a.eval_contact,
+        checkpoint=not a.no_checkpoint, truncate_s=a.truncate or None, loss=loss,
+        n_heldout=a.n_heldout, heldout_seed=a.heldout_seed, eval_duration_s=a.eval_duration,
     ).validate()  # fmt: skip
     return cfg, a
 
@@ -77,40 +127,40 @@ def main() -> None:
     t0 = time.perf_counter()
     res = tuning.tune(cfg, a.out, resume=a.resume)
     train_s = time.perf_counter() - t0
-    tuning.plot_loss(res.history, cfg.loss, a.out / "loss.png")
+    plots.plot_loss(res.history, cfg.loss, a.out / "loss.png")
 
+    table1 = controller.make_params()
     summary = {
         "config": cfg.to_json(),
         "machine": report.machine(),
         "train": {
+            "method": cfg.method,
             "compile_s": res.compile_s,
             "wall_s": train_s,
             "step_wall_s": [h["wall_s"] for h in res.history],
             "resumed_from_step": res.resumed_from,
             "loss": [h["loss"] for h in res.history],
+            "rollouts": [h["rollouts"] for h in res.history],
             "history": res.history,
         },
-        "table1": tuning.params_json(controller.make_params(), cfg.names),
+        "table1": tuning.params_json(table1, cfg.names),
         "tuned": tuning.params_json(res.best_params, cfg.names),  # the best training step
         "tuned_step": res.best_step,
-        "last": tuning.params_json(res.params, cfg.names),  # after the last update
+        "last": tuning.params_json(res.params, cfg.names),  # last update / CMA-ES mean
     }
     if cfg.n_heldout:
-        ho = tuning.heldout(cfg, {"table1": controller.make_params(), "tuned": res.best_params})
-        summary["heldout"] = {
-            "kinds": ho["kinds"],
-            "compile_s": ho["compile_s"],
-            **{k: {"summary": ho[k]["summary"], "per_env": ho[k]["per_env"],
-                   "wall_s": ho[k]["wall_s"]} for k in ("table1", "tuned")},
-            "tuned_minus_table1": tuning.paired(ho["table1"], ho["tuned"]),
-        }  # fmt: skip
-        tuning.plot_heldout(ho, ("table1", "tuned"), a.out / "heldout.png", cfg.eval_duration_s)
-        for k in ("force_mae_n", "motion_mae_y_mm", "alignment_mean_deg", "loss"):
-            t, u = (ho[n]["summary"][k] for n in ("table1", "tuned"))
-            print(f"{k:22s} table1 {t['mean']:.4g} +- {t['std']:.3g}   "
-                  f"tuned {u['mean']:.4g} +- {u['std']:.3g}")  # fmt: skip
+        t1 = time.perf_counter()
+        summary["heldout"] = ho = tuning.compare(cfg, table1, res.best_params)
+        summary["heldout"]["wall_s"] = time.perf_counter() - t1
+        plots.plot_heldout(ho, ("table1", "tuned"), a.out / "heldout.png", cfg.eval_duration_s)
+        for k, g in ho["goals"].items():
+            if isinstance(g, dict) and g["met"] is not None:
+                print(f"{k:26s} table1 {g['table1']:8.4g}  tuned {g['tuned']:8.4g}  "
+                      f"goal {g['goal']}: {'met' if g['met'] else 'missed'}")  # fmt: skip
+    summary["wall_s"] = time.perf_counter() - t0
     (a.out / "summary.json").write_text(json.dumps(summary, indent=1, default=_default))
-    print(f"wrote {a.out}/summary.json, loss.png" + (", heldout.png" if cfg.n_heldout else ""))
+    print(f"{summary['wall_s']:.0f} s in all; wrote {a.out}/summary.json, loss.png"
+          + (", heldout.png" if cfg.n_heldout else ""))  # fmt: skip
 
 
 def _default(o):
