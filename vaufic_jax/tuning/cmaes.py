@@ -25,7 +25,6 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 import numpy as np
-from evosax.algorithms import CMA_ES
 
 from vaufic_jax import controller, rollout
 from vaufic_jax.tuning.adam import best_entry, training_loss
@@ -66,8 +65,13 @@ def bound_violation(thetas: Theta) -> jax.Array:
     return sum(jax.tree.leaves(sq))
 
 
-def make_strategy(cfg: TunerConfig, theta0: Theta) -> tuple[CMA_ES, Any]:
-    """(evosax CMA_ES, its params with std_init = cfg.sigma0) for theta0's structure."""
+def make_strategy(cfg: TunerConfig, theta0: Theta) -> tuple[Any, Any]:
+    """(evosax CMA_ES, its params with std_init = cfg.sigma0) for theta0's structure.
+
+    evosax (and the flax it brings) is imported here, when CMA-ES runs: the rest of the
+    package, e.g. batched evaluation of tuned gains on a GPU machine, does without it."""
+    from evosax.algorithms import CMA_ES
+
     n_dims = sum(int(np.size(v)) for v in theta0.values())
     es = CMA_ES(population_size=cfg.population_size(n_dims), solution=theta0)
     return es, es.default_params.replace(std_init=jnp.asarray(cfg.sigma0, jnp.float32))
