@@ -44,6 +44,7 @@ from vaufic_jax.scenes import KINDS
 
 from vaufic_jax import batch, tuning
 from vaufic_jax.contact import CONTACT_MODELS
+from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 
 def main() -> None:
@@ -52,8 +53,8 @@ def main() -> None:
     ap.add_argument("--out", type=pathlib.Path, required=True)
     ap.add_argument("--chunk", type=int, default=None,
                     help="envs per compiled chunk (default: auto, config.auto_chunk)")  # fmt: skip
-    ap.add_argument("--vision", default="jax", choices=["jax", "oracle", "none"])
-    ap.add_argument("--contact", default="mujoco", choices=sorted(CONTACT_MODELS),
+    ap.add_argument("--vision", default="jax", choices=IN_LOOP_MODES)
+    ap.add_argument("--contact", default=batch.BatchConfig.contact, choices=sorted(CONTACT_MODELS),
                     help="pad-surface contact model of the loop (docs/contact.md)")  # fmt: skip
     ap.add_argument("--duration", type=float, default=20.0, help="s (the paper: 20)")
     ap.add_argument("--seed", type=int, default=0)

@@ -23,15 +23,19 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vaufic_jax import controller, rollout, tuning
+from vaufic_jax import controller, metrics, rollout, tuning
 from vaufic_jax.policy import paper_policy
 
 SEED = 0
-ROUND_TRIP_RTOL = 1e-6  # float32 exp(log(v))
-LOSS_RTOL = 1e-5  # JAX loss terms vs the numpy reference (float32 sums)
+ROUND_TRIP_RTOL = 1e-6  # float32 exp(log(v)): 2 roundings, exp amplifies log's by |log v| <= 9
+LOSS_RTOL = (
+    1e-5  # JAX float32 loss terms vs numpy float64: sums of 40 same-sign terms, 40 eps32 / 2
+)
 FD_RTOL = 1e-3  # float64 autodiff vs float64 central differences (measured ~1e-6)
 FD_STEP = 1e-5  # log-space step of the float64 differences
-F32_VS_F64_RTOL = 0.02  # the tuner's float32 gradient vs float64 (measured 0.1-0.3 %)
+F32_VS_F64_RTOL = (
+    0.02  # float32 vs float64 gradient (measured 0.1-0.3 %: rounding amplified by contact)
+)
 GRAD_HORIZON_S = 0.2  # first contact at ~0.09 s: 110 ms of contact, before the first
 # vision release (300 ms latency), so theta = l_s = 0
 GRAD_NAMES = ("K_max_ee", "C_m", "alpha", "K_p")
@@ -158,9 +162,16 @@ def _numpy_terms(tr, cfg, S_ti_min, S_tf_min):
         np.maximum(S_ti_min + cfg.tank_margin_j - t["S_ti_j"], 0) ** 2
         + np.maximum(S_tf_min + cfg.tank_margin_j - t["S_tf_j"], 0) ** 2
     )
+    ts, f_true_z = t["t_s"], t["f_true_ee"][:, 2]
+    t_first = ts[first] if c.any() else np.inf
+    settled = ts >= t_first + cfg.settle_s
+    window = (ts >= t_first) & (ts < t_first + cfg.settle_s)
     return dict(
-        force=force, motion=motion, path=path, alignment=alignment, contact=lost.mean(), tank=tank
-    )
+        force=force, motion=motion, path=path, alignment=alignment, contact=lost.mean(), tank=tank,
+        force_settled=np.mean((t["f_ext_ee"][settled, 2] - target[settled]) ** 2),
+        force_true_settled=np.mean((f_true_z[settled] - target[settled]) ** 2),
+        impact=f_true_z[window].max(),
+    )  # fmt: skip
 
 
 @pytest.mark.parametrize("force_target", ["rho_frc", "f_d"])
@@ -168,16 +179,71 @@ def test_loss_terms_match_numpy_reference(force_target):
     rng = np.random.default_rng(SEED)
     tr = _synthetic_traj(rng)
     params = controller.make_params()
-    cfg = tuning.LossConfig(force_target=force_target)
+    cfg = tuning.LossConfig(force_target=force_target, force_settled=2.0, impact=0.5)
     got = jax.jit(lambda t: tuning.loss_terms(t, params, cfg))(tr)
     ref = _numpy_terms(tr, cfg, float(params.S_ti_min_j), float(params.S_tf_min_j))
     assert ref["tank"] > 0 and ref["alignment"] > 0  # the synthetic data exercises each term
+    assert 0 < np.sum(np.asarray(tr.t_s) >= np.asarray(tr.t_s)[5] + cfg.settle_s) < len(tr.t_s)
     for k in tuning.LossConfig.TERMS:
         np.testing.assert_allclose(float(got[k]), ref[k], rtol=LOSS_RTOL, err_msg=k)
     total = tuning.weighted(got, cfg)
     np.testing.assert_allclose(
         float(total), sum(getattr(cfg, k) * ref[k] for k in ref), rtol=LOSS_RTOL
     )
+
+
+def test_settled_force_and_impact_terms_on_a_known_contact():
+    """Contact from t = 0.5 s with a 40 N impact at 0.6 s, then 15 N true force against a
+    15 N target, the observer reading 1 N high after 1.0 s (= first contact + 0.5 s)."""
+    rng = np.random.default_rng(SEED)
+    tr = _synthetic_traj(rng, n=60)  # t = 0.009 + 0.05 k
+    t = np.asarray(tr.t_s)
+    f_true = np.where(t >= 0.5, 15.0, 0.0)
+    f_true[np.argmin(np.abs(t - 0.6))] = 40.0
+    f_ext = np.where(t >= 1.0, 16.0, 5.0)
+    tr = dataclasses.replace(
+        tr,
+        f_true_ee=jnp.zeros((60, 6)).at[:, 2].set(f_true),
+        f_ext_ee=jnp.zeros((60, 6)).at[:, 2].set(f_ext),
+        rho_frc=jnp.ones(60), in_contact=jnp.asarray(f_true > 0.5),
+    )  # fmt: skip
+    terms = tuning.loss_terms(tr, controller.make_params(), tuning.LossConfig())
+    np.testing.assert_allclose(float(terms["force_settled"]), 1.0, rtol=1e-6)
+    np.testing.assert_allclose(float(terms["force_true_settled"]), 0.0, atol=1e-6)
+    np.testing.assert_allclose(float(terms["impact"]), 40.0, rtol=1e-6)
+    g = jax.grad(lambda f: tuning.loss_terms(
+        dataclasses.replace(tr, f_true_ee=tr.f_true_ee.at[:, 2].set(f)),
+        controller.make_params(), tuning.LossConfig())["impact"])(jnp.asarray(f_true))  # fmt: skip
+    assert float(jnp.sum(g)) == 1.0 and float(g[np.argmax(f_true)]) == 1.0  # the peak's
+    # the default objective is unchanged: the new terms weigh 0
+    assert all(getattr(tuning.LossConfig(), k) == 0 for k in ("force_settled", "impact"))
+
+
+def test_settled_loss_terms_agree_with_the_batch_metrics():
+    rng = np.random.default_rng(SEED)
+    tr = _synthetic_traj(rng, n=80)
+    cfg = tuning.LossConfig()
+    terms = tuning.loss_terms(tr, controller.make_params(), cfg)
+    m = metrics.trajectory_metrics(jax.tree.map(np.asarray, tr))  # the batch metrics' names
+    np.testing.assert_allclose(m["force_rmse_settled_n"] ** 2, terms["force_settled"], rtol=1e-5)
+    np.testing.assert_allclose(
+        m["force_true_rmse_settled_n"] ** 2, terms["force_true_settled"], rtol=1e-5
+    )
+    np.testing.assert_allclose(m["impact_peak_n"], terms["impact"], rtol=1e-6)
+
+
+def test_goals_compare_means_against_table1():
+    def ev(**means):
+        return {"summary": {k: {"mean": v} for k, v in means.items()}}
+
+    keys = (*tuning.GOALS, *tuning.NO_LOWER)
+    base = ev(**{k: 10.0 for k in keys})
+    better = ev(**{k: (11.0 if k in tuning.NO_LOWER else 6.0) for k in keys})
+    g = tuning.goals(base, better)
+    assert g["all_met"] and g["force_rmse_settled_n"]["relative_change"] == pytest.approx(-0.4)
+    worse = ev(**{**{k: 10.0 for k in keys}, "motion_mae_x_mm": 7.5})  # only -25 %
+    g = tuning.goals(base, worse)
+    assert not g["all_met"] and not g["motion_mae_x_mm"]["met"] and g["impact_peak_n"]["met"]
 
 
 def test_path_term_zero_when_wiping_and_large_when_standing_still():
@@ -315,16 +381,77 @@ def test_tune_resume_continues_optimizer_state(tmp_path: pathlib.Path):
         _fake_tune(tmp_path / "b", 8, resume=True, lr=0.2)
 
 
-def test_one_plus_one_es_on_a_quadratic():
-    x_star = np.array([0.3, -0.2, 0.1])
-    f = lambda x: float(np.sum((x - x_star) ** 2))  # noqa: E731
-    lo, hi = -np.ones(3), np.ones(3)
-    x, fx, best = tuning.one_plus_one_es(f, np.full(3, 0.9), lo, hi, 200, sigma0=0.3, seed=SEED)
-    assert len(best) == 200 and np.all(np.diff(best) <= 0)
-    assert fx < 1e-3 * f(np.full(3, 0.9))
-    # a box that excludes the optimum: the answer is on the box
-    x, _, _ = tuning.one_plus_one_es(f, np.zeros(3), lo, np.full(3, 0.05), 200, seed=SEED)
-    assert np.all(x <= 0.05) and x[0] > 0.04
+THETA0 = tuning.from_params(controller.make_params(), tuning.DEFAULT_NAMES)  # Table I
+
+
+def _quadratic_loss(theta, scene, key):
+    """theta's squared distance to Table I + shift (scene = (shift (), bad ())); the mean
+    over the scenes' shifts 0.2, 0.4 is 10 (d - 0.3)^2 + 0.1 per entry offset d from
+    Table I: minimal (0.1) at Table I + 0.3, inside the box."""
+    shift, bad = scene
+    val = sum(jnp.sum((theta[n] - THETA0[n] - shift) ** 2) for n in theta)
+    return val, ({t: val for t in tuning.LossConfig.TERMS}, bad > 0.5)
+
+
+CMA_DATA = ((jnp.array([0.2, 0.4]), jnp.zeros(2)), jnp.zeros((2, 2), jnp.uint32))
+
+
+def _cma_tune(tmp_path, steps, resume=False, seed=SEED):
+    cfg = tuning.TunerConfig(method="cmaes", steps=steps, n_train=2, seed=seed)
+    f = tuning.make_population_value(_quadratic_loss)
+    return tuning.tune(
+        cfg, tmp_path, resume=resume, progress=False, population_value=f, data=CMA_DATA
+    )
+
+
+CMA_GENERATIONS = 120  # 10 dims, population 10: ~1e-5 of the start's loss by then (seed 0)
+
+
+def test_cmaes_converges_on_a_quadratic_through_the_tuner(tmp_path: pathlib.Path):
+    res = _cma_tune(tmp_path, CMA_GENERATIONS)
+    excess = np.array([h["loss"] for h in res.history]) - 0.1  # above the minimum
+    start = 10 * 0.3**2  # Table I is 0.3 (log) from the optimum in each of the 10 entries
+    assert len(res.history) == CMA_GENERATIONS and res.history[0]["n_ok"] == 2
+    assert excess[-1] < 1e-3 * start
+    assert res.history[-1]["rollouts"] == CMA_GENERATIONS * 10 * 2  # default population 10
+    theta0 = tuning.from_params(controller.make_params(), tuning.DEFAULT_NAMES)
+    for n in res.theta:  # the search mean, at the optimum
+        np.testing.assert_allclose(res.theta[n], theta0[n] + 0.3, atol=0.02)
+    best = tuning.from_params(res.best_params, tuning.DEFAULT_NAMES)
+    assert sum(float(jnp.sum((best[n] - theta0[n] - 0.3) ** 2)) for n in best) == (
+        pytest.approx(excess.min(), rel=1e-2, abs=1e-6)
+    )
+
+
+def test_cmaes_resume_reproduces_the_uninterrupted_run(tmp_path: pathlib.Path):
+    straight = _cma_tune(tmp_path / "a", 8)
+    _cma_tune(tmp_path / "b", 3)
+    resumed = _cma_tune(tmp_path / "b", 8, resume=True)
+    assert resumed.resumed_from == 3
+    assert [h["pop_loss"] for h in resumed.history] == [h["pop_loss"] for h in straight.history]
+    for n in straight.theta:
+        np.testing.assert_array_equal(resumed.theta[n], straight.theta[n])
+    other = _cma_tune(tmp_path / "c", 3, seed=SEED + 1)  # the seed matters
+    assert other.history[0]["pop_loss"] != straight.history[0]["pop_loss"]
+
+
+def test_cmaes_failed_candidate_is_ranked_last_not_averaged():
+    f = tuning.make_population_value(_quadratic_loss)
+    theta0 = tuning.from_params(controller.make_params(), tuning.DEFAULT_NAMES)
+    thetas = jax.tree.map(lambda v: jnp.stack([v, v + 1.0]), theta0)
+    bad = ((jnp.array([0.0, 0.0]), jnp.array([0.0, 1.0])), CMA_DATA[1])  # 2nd scene fails
+    loss, info = f(thetas, *bad)
+    assert np.all(np.isnan(loss))  # every candidate has a failed scene
+    loss, info = f(thetas, *CMA_DATA)
+    np.testing.assert_allclose(loss, [10 * 0.1, 10 * 0.5], rtol=1e-5)  # mean of (d - s)^2
+    assert info["loss"].shape == (2, 2) and bool(np.all(info["ok"]))
+
+
+def test_cmaes_penalises_candidates_outside_the_box():
+    theta = tuning.from_params(controller.make_params(), ("C_m",))
+    lo, hi = tuning.log_bounds(("C_m",))
+    thetas = {"C_m": jnp.stack([theta["C_m"], hi["C_m"] + 0.5, lo["C_m"] - 2.0])}
+    np.testing.assert_allclose(tuning.cmaes.bound_violation(thetas), [0.0, 0.25, 4.0], rtol=1e-5)
 
 
 def test_flatten_theta_round_trip():
@@ -420,3 +547,39 @@ def test_tuner_float32_gradient_matches_float64(grad_setup, grad_x64):
         g64 = float(grad64[n] if i is None else grad64[n][i])
         assert abs(g32 - g64) <= F32_VS_F64_RTOL * abs(g64), f"{n}[{i}]: f32 {g32} vs f64 {g64}"
     assert math.isfinite(float(jnp.sum(grad["K_max_ee"])))
+
+
+@pytest.mark.slow
+def test_cmaes_real_loop_end_to_end(tmp_path: pathlib.Path):
+    """Two generations of 4 candidates x 2 curvatures x 0.2 s through the training loop, in
+    one vmapped call per generation (the compile is most of the ~1 min)."""
+    cfg = tuning.TunerConfig(
+        method="cmaes", steps=2, n_train=2, duration_s=0.2, vision="oracle", population=4
+    )
+    res = tuning.tune(cfg, tmp_path, progress=False)
+    assert [h["step"] for h in res.history] == [0, 1]
+    for h in res.history:
+        assert len(h["pop_loss"]) == 4 and h["pop_n_ok"] == [2, 2, 2, 2]
+        assert np.all(np.isfinite(h["pop_loss"])) and h["loss"] == min(h["pop_loss"])
+    assert res.history[-1]["rollouts"] == 2 * 4 * 2
+    assert len(set(res.history[0]["pop_loss"])) == 4  # the candidates differ
+    doc = json.loads((tmp_path / "checkpoint" / "params.json").read_text())
+    assert doc["step"] == 2 and doc["config"]["method"] == "cmaes"
+    tuning.from_params(res.best_params, cfg.names)  # inside the box
+
+
+def test_optimize_gains_quick_defaults_and_overrides():
+    import importlib.util
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "tuning" / "optimize_gains.py"
+    spec = importlib.util.spec_from_file_location("optimize_gains", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    cfg, _ = mod.parse_config(["--out", "/tmp/x", "--quick", "--steps", "7"])
+    assert (cfg.n_train, cfg.duration_s, cfg.n_heldout, cfg.steps) == (2, 3.0, 2, 7)
+    cfg, _ = mod.parse_config(
+        ["--out", "/tmp/x", "--method", "cmaes", "--estimator", "alpha_order"]
+    )
+    assert cfg == tuning.TunerConfig(
+        method="cmaes", estimator=tuning.EstimatorConfig(name="alpha_order")
+    )

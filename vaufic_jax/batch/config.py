@@ -21,17 +21,18 @@ from vaufic_jax import rollout, sensing
 from vaufic_jax.contact import SmoothContactParams
 from vaufic_jax.controller import ControllerOptions, ControllerParams
 from vaufic_jax.controller.params import InvalidParameterError
+from vaufic_jax.errors import Error
 from vaufic_jax.experiment import StartPose
 from vaufic_jax.scenes import KINDS
+from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 # (ours) Joint torque sensor noise std: the paper gives none; 0.05 N m is small against the
 # ~1-5 N m contact torques of 15 N at the Panda's reach and keeps the observer's force
 # estimate noise well under 1 N (std 0.05 * sqrt(K_O dt / (2 - K_O dt)) ~ 0.011 N m).
 DEFAULT_OBSERVER_NOISE_NM = 0.05
-VISION_MODES = ("jax", "oracle", "none")  # "external" needs a host loop (rollout_host)
 
 
-class BatchConfigError(ValueError):
+class BatchConfigError(Error, ValueError):
     """Inconsistent batch-evaluation settings (sizes, seeds, devices, jitter, criteria)."""
 
 
@@ -131,7 +132,7 @@ class BatchConfig:
     vision: str = "jax"
     duration_s: float = 20.0
     record_every: int = 10
-    contact: str = "mujoco"
+    contact: str = rollout.DEFAULT_CONFIG.contact
     smooth_contact: SmoothContactParams = dataclasses.field(default_factory=SmoothContactParams)
     options: ControllerOptions = dataclasses.field(default_factory=ControllerOptions)
     params: ControllerParams | None = None
@@ -150,8 +151,8 @@ class BatchConfig:
             raise BatchConfigError(f"n must be an int >= 1, got {self.n!r}")
         if not _is_int(self.seed) or not 0 <= self.seed < 2**32:
             raise BatchConfigError(f"seed must be an int in [0, 2**32), got {self.seed!r}")
-        if self.vision not in VISION_MODES:
-            raise BatchConfigError(f"vision must be one of {VISION_MODES}, got {self.vision!r}")
+        if self.vision not in IN_LOOP_MODES:  # "external" needs a host loop (rollout_host)
+            raise BatchConfigError(f"vision must be one of {IN_LOOP_MODES}, got {self.vision!r}")
         if self.chunk_size is not None and (not _is_int(self.chunk_size) or self.chunk_size < 1):
             raise BatchConfigError(f"chunk_size must be an int >= 1, got {self.chunk_size!r}")
         if not _is_int(self.pipeline_depth) or self.pipeline_depth < 1:
