@@ -133,6 +133,10 @@ METRIC_NAMES: tuple[str, ...] = (
     "force_rmse_in_contact_n",
     "force_true_mae_n",
     "force_true_rmse_n",
+    "force_rmse_settled_n",
+    "force_true_rmse_settled_n",
+    "force_true_min_settled_n",
+    "impact_peak_n",
     "observer_error_rms_n",
     "lateral_force_max_n",
     "tank_impedance_min_j",
@@ -162,7 +166,8 @@ def flat_metrics(m: dict[str, Any]) -> dict[str, float]:
     for name in (
         "rho_align_full_at_s", "force_mae_n", "force_rmse_n", "force_mae_in_contact_n",
         "force_rmse_in_contact_n", "force_true_mae_n", "force_true_rmse_n",
-        "observer_error_rms_n", "lateral_force_max_n", "duration_s", "first_contact_s",
+        "force_rmse_settled_n", "force_true_rmse_settled_n", "force_true_min_settled_n",
+        "impact_peak_n", "observer_error_rms_n", "lateral_force_max_n", "duration_s", "first_contact_s",
         "contact_loss_fraction",
     ):  # fmt: skip
         out[name] = f(m[name])
@@ -227,6 +232,12 @@ def trajectory_metrics_jax(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
     fmae, frmse = _masked_mae_rmse(f_err, ones)
     fmae_c, frmse_c = _masked_mae_rmse(f_err, contact)
     ftmae, ftrmse = _masked_mae_rmse(f_err_true, ones)
+    t_first = t[jnp.minimum(first, n - 1)]
+    settled = any_contact & (t >= t_first + SETTLE_S)
+    impact = (jnp.arange(n) >= first) & ~settled
+    f_n_true = traj.f_true_ee[:, force_axis]
+    _, frmse_s = _masked_mae_rmse(f_err, settled)
+    _, ftrmse_s = _masked_mae_rmse(f_err_true, settled)
 
     tool_z = traj.R_0_ee[:, :, 2]
     b = -traj.surface_normal_0
@@ -251,6 +262,11 @@ def trajectory_metrics_jax(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
         force_mae_n=fmae, force_rmse_n=frmse,
         force_mae_in_contact_n=fmae_c, force_rmse_in_contact_n=frmse_c,
         force_true_mae_n=ftmae, force_true_rmse_n=ftrmse,
+        force_rmse_settled_n=frmse_s, force_true_rmse_settled_n=ftrmse_s,
+        force_true_min_settled_n=jnp.where(
+            jnp.any(settled), _min(jnp.where(settled, f_n_true, jnp.inf)), nan
+        ),
+        impact_peak_n=jnp.where(jnp.any(impact), _max(jnp.where(impact, f_n_true, -jnp.inf)), nan),
         observer_error_rms_n=jnp.sqrt(jnp.mean(obs_err**2)),
         lateral_force_max_n=jnp.where(n_c > 0, _max(jnp.where(contact, lateral, -jnp.inf)), 0.0),
         tank_impedance_min_j=_min(traj.S_ti_j), tank_impedance_max_j=_max(traj.S_ti_j),
