@@ -9,13 +9,17 @@ Float tolerances, stated: the same compiled program (same chunk size and devices
 bit-identical rows run to run, with or without a NaN neighbour, with padding, and at another
 position in the chunk. Another chunk size, or the same chunk sharded over 2 devices, is
 another XLA program; its float32 rounding differs by an ulp from the first step on, which
-the contact dynamics amplify to ~6e-4 relative after 0.3 s (chunk 2 vs 4, and 2 devices vs
-1). Rows across programs are compared with CROSS_WIDTH_RTOL / _ATOL (about 15x the measured
-spread); every flag and integer column must still be equal. Today's path (q0 from the C IK,
+the contact dynamics amplify: after 0.3 s (chunk 2 vs 4, and 2 devices vs 1) the metrics
+differ by up to 6e-4 relative with the MuJoCo contact and 4.5e-4 with the smooth one, but
+the peaks of the impact transient sampled at the 100 Hz record rate (torque_peak_*,
+impact_peak_n, lateral_force_max_n, alignment_max_deg) by up to 2.4 % (torque_peak_j6_nm,
+smooth contact): an ulp moves the impact within a sample. Rows across programs are compared
+with CROSS_WIDTH_RTOL / _ATOL (15-20x the measured spread), the peaks with PEAK_RTOL (4x);
+every flag and integer column must still be equal. Today's path (q0 from the C IK,
 stopped at 1e-4 m / 1e-3 rad, and the numpy metrics per environment) starts within 3e-5 rad
 of the batched IK's q0 (run to float32 resolution) on these environments and its rows agree
 with the batch rows within the same cross-program tolerances (measured: at most 0.25 %
-relative, on force_true_mae_n, 4x inside them).
+relative on the metrics, 2.5 % on the peaks).
 """
 
 import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
@@ -64,17 +68,21 @@ DURATION_S = 0.3
 CFG = BatchConfig(n=N_ENVS, seed=SEED, vision="oracle", duration_s=DURATION_S, chunk_size=4)
 CROSS_WIDTH_RTOL = 1e-2
 CROSS_WIDTH_ATOL = 1e-3  # in each column's unit (mm, N, deg, J, N m, s, fraction)
+PEAK_RTOL = 0.1
+_PEAKS = ("torque_peak_", "impact_peak_n", "lateral_force_max_n", "alignment_max_deg")
 
 
-def _diff(a: dict, b: dict, rtol: float = 0.0, atol: float = 0.0, skip=()) -> dict:
-    """Columns where rows a and b differ (floats within rtol/atol, NaN == NaN; others exactly)."""
+def _diff(a: dict, b: dict, rtol: float = 0.0, atol: float = 0.0, skip=(), peak_rtol=None) -> dict:
+    """Columns where rows a and b differ (floats within rtol/atol, the peaks within
+    peak_rtol if given, NaN == NaN; others exactly)."""
     out = {}
     for k in a.keys() | b.keys():
         if k.startswith(tuple(skip)):
             continue
         x, y = a.get(k), b.get(k)
+        r = peak_rtol if peak_rtol is not None and k.startswith(_PEAKS) else rtol
         if isinstance(x, float) and isinstance(y, float):
-            same = (math.isnan(x) and math.isnan(y)) or abs(x - y) <= atol + rtol * abs(y)
+            same = (math.isnan(x) and math.isnan(y)) or abs(x - y) <= atol + r * abs(y)
         else:
             same = x == y
         if not same:
@@ -305,7 +313,7 @@ def test_same_rows_run_to_run_with_padding_and_at_other_positions(cache, run4):
 @pytest.fixture(scope="module")
 def envs4(cache):
     """The 4 environments of CFG, prepared on the host side (for evaluate_envs)."""
-    make = jax.jit(lambda i: make_envs(cache.model(), jnp.uint32(SEED), i))
+    make = jax.jit(lambda i: make_envs(cache.model(), jnp.uint32(SEED), i, contact=CFG.contact))
     return jax.device_get(make(jnp.arange(N_ENVS)))
 
 
@@ -314,7 +322,7 @@ def test_nan_env_is_flagged_and_isolated(cache, run4, envs4):
     rows, _ = run4
     clean, _ = evaluate_envs(envs4, CFG, cache=cache, progress=False)
     for a, b in zip(clean, rows, strict=True):  # the same environments through evaluate
-        assert _diff(a, b, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL) == {}
+        assert _diff(a, b, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL, peak_rtol=PEAK_RTOL) == {}
     bad = envs4.replace(q0=envs4.q0.copy())
     bad.q0[1] = np.nan
     rows_bad, s = evaluate_envs(bad, CFG, cache=cache, progress=False)
@@ -334,7 +342,7 @@ def test_chunk_sizes_2_and_4_agree(cache, run4):
     for a, b in zip(rows2, rows, strict=True):
         inputs = {k: v for k, v in a.items() if k.startswith(("surf_", "start_", "key_", "kind"))}
         assert _diff(inputs, {k: b[k] for k in inputs}, 0.0, 1e-6) == {}, "inputs: chunk-free"
-        assert _diff(a, b, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL) == {}
+        assert _diff(a, b, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL, peak_rtol=PEAK_RTOL) == {}
 
 
 @pytest.mark.slow
@@ -352,7 +360,9 @@ def test_unreachable_start_is_a_flagged_row_others_unaffected(cache, envs4):
     starts[6] = experiment.StartPose(xy_s=(0.6, 0.0))  # 1.15 m from the base
     two = jax.tree.map(lambda a: np.concatenate([a, a]), envs4.surface)
     keys = np.concatenate([envs4.key, envs4.key])
-    e = envs_from_surfaces(cache.model(), two, starts, keys, index=np.arange(8))
+    e = envs_from_surfaces(
+        cache.model(), two, starts, keys, index=np.arange(8), contact=CFG.contact
+    )
     got, s = evaluate_envs(e, CFG, cache=cache, progress=False)
     r = got[6]
     assert r["setup_failed"] and r["setup_error"] == "ik_not_converged"
@@ -398,7 +408,9 @@ def test_rows_match_todays_path_on_the_same_surfaces_and_starts(cache, run4, env
         same = {k: float(dev[k][i]) for k in today}
         assert _diff(same, today, 1e-4, 1e-4) == {}, "device vs numpy metrics"
         new = {k: rows[i][k] for k in today}
-        assert _diff(new, today, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL) == {}, f"env {i}"
+        assert _diff(new, today, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL, peak_rtol=PEAK_RTOL) == {}, (
+            f"env {i}"
+        )
 
 
 @pytest.mark.slow
@@ -470,4 +482,4 @@ def test_sharding_over_2_devices_matches_one_device(cli_run, run4):
                 parsed[k] = float(g[k])
             else:
                 parsed[k] = g[k]
-        assert _diff(parsed, want, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL) == {}
+        assert _diff(parsed, want, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL, peak_rtol=PEAK_RTOL) == {}

@@ -219,10 +219,10 @@ def test_unreachable_and_touching_starts_are_flagged(model, sampled):
     keys = np.zeros((4, 2), np.uint32)
     good = experiment.StartPose()
     starts = [good] * 4
-    e_ok = jax.device_get(E.envs_from_surfaces(model, s, starts, keys))
+    e_ok = jax.device_get(E.envs_from_surfaces(model, s, starts, keys, contact="mujoco"))
     starts[1] = experiment.StartPose(xy_s=(0.6, 0.0))  # 1.15 m from the base: out of reach
     starts[2] = experiment.StartPose(clearance_m=-0.004)  # the pad 4 mm inside the surface
-    e = jax.device_get(E.envs_from_surfaces(model, s, starts, keys))
+    e = jax.device_get(E.envs_from_surfaces(model, s, starts, keys, contact="mujoco"))
     assert e_ok.setup_code.tolist() == [0, 0, 0, 0]
     assert e.setup_code.tolist() == [0, 2, 4, 0]
     assert E.setup_reasons(2) == ["ik_not_converged"] and E.setup_reasons(6) == [
@@ -263,7 +263,9 @@ def test_start_contact_check_agrees_with_mujoco_c(model):
                              clearance_m=float(clear[i]), tilt_deg=15.0)
         for i in range(48)
     ]  # fmt: skip
-    e = jax.device_get(E.envs_from_surfaces(model, envs.surface, starts, envs.key))
+    e = jax.device_get(
+        E.envs_from_surfaces(model, envs.surface, starts, envs.key, contact="mujoco")
+    )
     touching = []
     for i in range(48):
         cm = experiment.model_for(_host_surface(envs, i))

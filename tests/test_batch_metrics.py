@@ -15,6 +15,7 @@ failures):
 import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
 
 # isort: split
+import importlib
 import math
 
 import jax
@@ -96,13 +97,16 @@ def _compare(got: dict, want: dict, rtol: float, atol: float) -> dict:
 
 
 def test_metric_names_align_with_the_tuner():
-    """The tuner's scalar names (vaufic_jax.tuning._scalar_metrics) are metric names here."""
-    tuner = {
-        "force_mae_n", "force_rmse_n", "force_true_mae_n", "alignment_mean_deg",
-        "alignment_max_deg", "contact_loss_fraction", "tank_impedance_min_j",
-        "tank_force_min_j", *(f"motion_{s}_{a}_mm" for s in ("mae", "rmse") for a in "xyz"),
-    }  # fmt: skip
-    assert tuner <= set(metrics.METRIC_NAMES)
+    """Every scalar the tuner reports (vaufic_jax.tuning.heldout._scalar_metrics) is a metric
+    of the batch rows under the same name, with the same value."""
+    heldout = importlib.import_module("vaufic_jax.tuning.heldout")  # the module, not the function
+
+    tr = synthetic("random", seed=7)
+    m = metrics.trajectory_metrics(rollout.Trajectory(**tr))
+    tuner, flat = heldout._scalar_metrics(m), metrics.flat_metrics(m)
+    assert set(tuner) - {"failed"} <= set(metrics.METRIC_NAMES)
+    for k, v in tuner.items():
+        assert v == flat[k] or (math.isnan(v) and math.isnan(flat[k])), k
     assert len(set(metrics.METRIC_NAMES)) == len(metrics.METRIC_NAMES)
 
 

@@ -32,7 +32,7 @@ import jax.numpy as jnp
 import numpy as np
 from mujoco import mjx
 
-from vaufic_jax import experiment, robot
+from vaufic_jax import experiment, robot, rollout
 from vaufic_jax._pytree import pytree_dataclass
 from vaufic_jax.contact import SmoothContactParams, smooth
 from vaufic_jax.scenes import KINDS, grid, surfaces
@@ -50,6 +50,7 @@ SETUP_REASONS = {
 }
 _BASE_START = experiment.StartPose()
 DEFAULT_SMOOTH = SmoothContactParams()
+DEFAULT_CONTACT = rollout.DEFAULT_CONFIG.contact  # the loop's default contact model
 
 
 @pytree_dataclass
@@ -173,7 +174,7 @@ def setup(
     kind: jax.Array,
     surface_ok: jax.Array | None = None,
     surface_attempts: jax.Array | None = None,
-    contact: str = "mujoco",
+    contact: str = DEFAULT_CONTACT,
     smooth_contact: SmoothContactParams = DEFAULT_SMOOTH,
 ) -> EnvBatch:
     """Environments from given surfaces (n,), start poses (dict of (n,) arrays named as in
@@ -218,7 +219,7 @@ def make_envs(
     start_jitter: StartJitter | None = None,
     resample_attempts: int = 0,
     max_surface_attempts: int = MAX_ATTEMPTS_BATCHED,
-    contact: str = "mujoco",
+    contact: str = DEFAULT_CONTACT,
     smooth_contact: SmoothContactParams = DEFAULT_SMOOTH,
 ) -> EnvBatch:
     """Environments `indices` (n,) of `seed` (module doc), batched and jittable (seed and
@@ -270,7 +271,7 @@ def envs_from_surfaces(
     *,
     kind: str | list[str] = "flat",
     index: np.ndarray | None = None,
-    contact: str = "mujoco",
+    contact: str = DEFAULT_CONTACT,
     smooth_contact: SmoothContactParams = DEFAULT_SMOOTH,
 ) -> EnvBatch:
     """Environments from given surfaces (fields (n,), e.g. `scenes.stack` of the paper's
