@@ -33,9 +33,11 @@ LOSS_RTOL = (
 )
 FD_RTOL = 1e-3  # float64 autodiff vs float64 central differences (measured ~1e-6)
 FD_STEP = 1e-5  # log-space step of the float64 differences
-F32_VS_F64_RTOL = (
-    0.02  # float32 vs float64 gradient (measured 0.1-0.3 %: rounding amplified by contact)
-)
+# float32 vs float64 gradient: rounding amplified by the contact. Measured 0.1-0.3 % with the
+# MuJoCo contact (AMD, 2026-12-13); with the smooth contact (the tuner's default since
+# 2026-12-15) up to 3.2 % on d/d K_p,z (Intel Xeon): the stiff first impact at ~0.09 s, whose
+# sensitivity to the pad's approach speed the 110 ms horizon ends inside of.
+F32_VS_F64_RTOL = 0.05
 GRAD_HORIZON_S = 0.2  # first contact at ~0.09 s: 110 ms of contact, before the first
 # vision release (300 ms latency), so theta = l_s = 0
 GRAD_NAMES = ("K_max_ee", "C_m", "alpha", "K_p")
