@@ -6,7 +6,7 @@ Gradient reference: float32 finite differences of the loop are useless in contac
 float32 loss jumps by ~0.5 % between parameters 3e-3 apart in log space: rounding is
 amplified by the contact dynamics; measured), so the reference is float64 central
 differences (h = 1e-5) of the same loss, and the tuner's float32 gradient is compared with
-the float64 gradient.
+the float64 gradient. Both under each contact model (MuJoCo's and the smooth one).
 """
 
 import dataclasses
@@ -31,7 +31,11 @@ ROUND_TRIP_RTOL = 1e-6  # float32 exp(log(v))
 LOSS_RTOL = 1e-5  # JAX loss terms vs the numpy reference (float32 sums)
 FD_RTOL = 1e-3  # float64 autodiff vs float64 central differences (measured ~1e-6)
 FD_STEP = 1e-5  # log-space step of the float64 differences
-F32_VS_F64_RTOL = 0.02  # the tuner's float32 gradient vs float64 (measured 0.1-0.3 %)
+# The tuner's float32 gradient vs float64, per contact model (measured over the CHECKED
+# entries: mujoco 0.1-0.3 %; smooth 0.02 % (C_m, alpha), 1.3 % (K_max x), 3.2 % (K_p z): the
+# 24 kN/m penalty stiffness amplifies float32 rounding in the force-loop gains).
+F32_VS_F64_RTOL = {"mujoco": 0.02, "smooth": 0.06}
+F32_VALUE_RTOL = 1e-3  # the float32 loss vs float64 (measured 5e-6 with the smooth contact)
 GRAD_HORIZON_S = 0.2  # first contact at ~0.09 s: 110 ms of contact, before the first
 # vision release (300 ms latency), so theta = l_s = 0
 GRAD_NAMES = ("K_max_ee", "C_m", "alpha", "K_p")
@@ -484,11 +488,12 @@ def _rollout_x64(params, scene, policy, key, *, model, config):
     return rollout.finish(recs, scene, carry)
 
 
-@pytest.fixture(scope="module")
-def grad_setup():
+@pytest.fixture(scope="module", params=["mujoco", "smooth"])
+def grad_setup(request):
     scenes, keys, _ = tuning.scenes_from_seed(SEED, 1)
     base = controller.make_params(**GRAD_BASE)
-    return scenes, keys, base, tuning.train_config(GRAD_HORIZON_S, 0.05, "oracle", True)
+    cfg = tuning.train_config(GRAD_HORIZON_S, 0.05, "oracle", True, contact=request.param)
+    return scenes, keys, base, cfg
 
 
 @pytest.fixture(scope="module")
@@ -537,11 +542,14 @@ def test_tuner_float32_gradient_matches_float64(grad_setup, grad_x64):
     theta = tuning.from_params(base, GRAD_NAMES)
     value, grad, _ = tuning.make_value_and_grad(loss)(theta, scenes, keys)
     assert value.dtype == jnp.float32
-    np.testing.assert_allclose(float(value), float(value64), rtol=F32_VS_F64_RTOL)
+    rtol = F32_VS_F64_RTOL[cfg.contact]
+    np.testing.assert_allclose(float(value), float(value64), rtol=F32_VALUE_RTOL)
+    rel = {}
     for n, i in CHECKED:
         g32 = float(grad[n] if i is None else grad[n][i])
         g64 = float(grad64[n] if i is None else grad64[n][i])
-        assert abs(g32 - g64) <= F32_VS_F64_RTOL * abs(g64), f"{n}[{i}]: f32 {g32} vs f64 {g64}"
+        rel[f"{n}[{i}]"] = abs(g32 - g64) / abs(g64)
+    assert max(rel.values()) <= rtol, f"{cfg.contact}: f32 vs f64 relative errors {rel}"
     assert math.isfinite(float(jnp.sum(grad["K_max_ee"])))
 
 
