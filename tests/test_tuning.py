@@ -27,8 +27,10 @@ from vaufic_jax import controller, metrics, rollout, tuning
 from vaufic_jax.policy import paper_policy
 
 SEED = 0
-ROUND_TRIP_RTOL = 1e-6  # float32 exp(log(v))
-LOSS_RTOL = 1e-5  # JAX loss terms vs the numpy reference (float32 sums)
+ROUND_TRIP_RTOL = 1e-6  # float32 exp(log(v)): 2 roundings, exp amplifies log's by |log v| <= 9
+LOSS_RTOL = (
+    1e-5  # JAX float32 loss terms vs numpy float64: sums of 40 same-sign terms, 40 eps32 / 2
+)
 FD_RTOL = 1e-3  # float64 autodiff vs float64 central differences (measured ~1e-6)
 FD_STEP = 1e-5  # log-space step of the float64 differences
 # The tuner's float32 gradient vs float64, per contact model (measured over the CHECKED

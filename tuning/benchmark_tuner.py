@@ -46,6 +46,7 @@ import numpy as np
 
 from vaufic_jax import controller, plots, report, tuning
 from vaufic_jax.contact import CONTACT_MODELS
+from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 
 def _setup(n: int, duration_s: float, cfg: tuning.TunerConfig, checkpoint: bool = True):
@@ -279,7 +280,7 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="runs per method")
     ap.add_argument("--estimator", default="first_order", choices=tuning.ESTIMATORS,
                     help="adam's gradient estimator in the comparison")  # fmt: skip
-    ap.add_argument("--vision", default=d.vision, choices=["jax", "oracle", "none"])
+    ap.add_argument("--vision", default=d.vision, choices=IN_LOOP_MODES)
     ap.add_argument("--contact", default=d.contact, choices=sorted(CONTACT_MODELS),
                     help="training rollouts' contact model")  # fmt: skip
     ap.add_argument("--population", type=int, default=0, help="CMA-ES (0: 4 + 3 ln n)")

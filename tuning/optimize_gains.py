@@ -29,6 +29,7 @@ import jax
 
 from vaufic_jax import controller, plots, report, tuning
 from vaufic_jax.contact import CONTACT_MODELS
+from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 # --quick: the whole pipeline in a few minutes on a 2-core CPU (a demonstration, not a
 # tuning: 3 s horizons see only the contact transient, rho_align barely rises).
@@ -80,7 +81,7 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
                     help="CMA-ES candidates per generation (0: 4 + 3 ln n)")  # fmt: skip
     ap.add_argument("--sigma0", type=float, default=d.sigma0, help="CMA-ES step, log space")
     ap.add_argument("--temperature", type=float, default=d.temperature, help="smooth-law width")
-    ap.add_argument("--vision", default=d.vision, choices=["jax", "oracle", "none"])
+    ap.add_argument("--vision", default=d.vision, choices=IN_LOOP_MODES)
     ap.add_argument("--contact", default=d.contact, choices=sorted(CONTACT_MODELS),
                     help="training rollouts' contact model")  # fmt: skip
     ap.add_argument("--eval-contact", default=d.eval_contact, choices=sorted(CONTACT_MODELS),

@@ -2,7 +2,8 @@
 
 import jax.numpy as jnp
 
-from vaufic_jax._pytree import pytree_dataclass
+from vaufic_jax._dtypes import default_float
+from vaufic_jax._pytree import array_args, pytree_dataclass
 
 
 @pytree_dataclass
@@ -18,6 +19,7 @@ class WipingPolicy:
     omega_rad_s: jnp.ndarray  # ()
     drift_m_s: jnp.ndarray  # () along ee y
 
+    @array_args
     def motion_ee(self, t_s: jnp.ndarray) -> jnp.ndarray:
         """x_d^ee(t) (6,): translation [m] and rotation vector [rad] (zero here)."""
         wt = self.omega_rad_s * t_s
@@ -26,16 +28,18 @@ class WipingPolicy:
         z = jnp.zeros_like(x)
         return jnp.stack([x, y, z, z, z, z])
 
+    @array_args
     def force_ee_at(self, t_s: jnp.ndarray) -> jnp.ndarray:
         """f_d^ee(t) (6,) [N, N m]: constant for the wiping policy."""
         return self.force_ee + 0.0 * t_s
 
 
 def paper_policy() -> WipingPolicy:
-    """The paper's wiping policy (Sec. III-B)."""
+    """The paper's wiping policy (Sec. III-B), in the library's float dtype (`_dtypes`)."""
+    f = default_float()
     return WipingPolicy(
-        force_ee=jnp.array([0.0, 0.0, 15.0, 0.0, 0.0, 0.0], jnp.float32),
-        radius_m=jnp.asarray(0.04, jnp.float32),
-        omega_rad_s=jnp.asarray(2.0, jnp.float32),
-        drift_m_s=jnp.asarray(-0.005, jnp.float32),
+        force_ee=jnp.array([0.0, 0.0, 15.0, 0.0, 0.0, 0.0], f),
+        radius_m=jnp.asarray(0.04, f),
+        omega_rad_s=jnp.asarray(2.0, f),
+        drift_m_s=jnp.asarray(-0.005, f),
     )

@@ -12,6 +12,7 @@ from vaufic_jax.controller import ControllerParams
 from vaufic_jax.tuning.gradients import AGGREGATES, DEFAULT_TRUNCATE_S, EstimatorConfig
 from vaufic_jax.tuning.loss import LossConfig
 from vaufic_jax.tuning.params import DEFAULT_NAMES, Theta, TuningError, check_names
+from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 METHODS = ("adam", "cmaes")
 
@@ -83,8 +84,8 @@ class TunerConfig:
             raise TuningError(f"clip_factor must be > 0 or None, got {self.clip_factor}")
         if not (self.learning_rate > 0 and self.temperature > 0 and self.duration_s > 0):
             raise TuningError("learning_rate, temperature and duration_s must be > 0")
-        if self.vision not in ("jax", "oracle", "none"):
-            raise TuningError(f"vision must be jax, oracle or none, got {self.vision!r}")
+        if self.vision not in IN_LOOP_MODES:
+            raise TuningError(f"vision must be one of {IN_LOOP_MODES}, got {self.vision!r}")
         for c in (self.contact, self.eval_contact):
             if c is not None and c not in CONTACT_MODELS:
                 raise TuningError(f"contact must be one of {sorted(CONTACT_MODELS)}, got {c!r}")

@@ -26,9 +26,10 @@ import numpy as np
 
 from vaufic_jax import controller
 from vaufic_jax.controller import ControllerParams
+from vaufic_jax.errors import Error
 
 
-class TuningError(ValueError):
+class TuningError(Error, ValueError):
     """Bad tuner input: unknown parameter names, bounds, loss weights or a stale checkpoint."""
 
 
