@@ -92,6 +92,8 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap.add_argument("--force-gains", action="store_true", help="also tune K_p, K_i, delta_c")
     ap.add_argument("--loss-config", type=pathlib.Path, help="JSON of LossConfig fields")
     ap.add_argument("--weights", default="", help='e.g. "force=1,motion=0.02,contact=5"')
+    ap.add_argument("--transfer-contact", nargs="*", default=[], choices=sorted(CONTACT_MODELS),
+                    help="also evaluate the held-out set under these contact models")  # fmt: skip
     ap.add_argument("--n-heldout", type=int, default=d.n_heldout)
     ap.add_argument("--heldout-seed", type=int, default=d.heldout_seed)
     ap.add_argument("--eval-duration", type=float, default=d.eval_duration_s)
@@ -153,10 +155,15 @@ def main() -> None:
         summary["heldout"] = ho = tuning.compare(cfg, table1, res.best_params)
         summary["heldout"]["wall_s"] = time.perf_counter() - t1
         plots.plot_heldout(ho, ("table1", "tuned"), a.out / "heldout.png", cfg.eval_duration_s)
-        for k, g in ho["goals"].items():
-            if isinstance(g, dict) and g["met"] is not None:
-                print(f"{k:26s} table1 {g['table1']:8.4g}  tuned {g['tuned']:8.4g}  "
-                      f"goal {g['goal']}: {'met' if g['met'] else 'missed'}")  # fmt: skip
+        summary["transfer"] = {
+            c: tuning.compare(cfg, table1, res.best_params, contact=c) for c in a.transfer_contact
+        }
+        for name, h in {ho["contact"]: ho, **summary["transfer"]}.items():
+            print(f"held-out, {name} contact:")
+            for k, g in h["goals"].items():
+                if isinstance(g, dict) and g["met"] is not None:
+                    print(f"  {k:26s} table1 {g['table1']:8.4g}  tuned {g['tuned']:8.4g}  "
+                          f"goal {g['goal']}: {'met' if g['met'] else 'missed'}")  # fmt: skip
     summary["wall_s"] = time.perf_counter() - t0
     (a.out / "summary.json").write_text(json.dumps(summary, indent=1, default=_default))
     print(f"{summary['wall_s']:.0f} s in all; wrote {a.out}/summary.json, loss.png"

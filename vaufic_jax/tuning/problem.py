@@ -7,8 +7,7 @@
 - Contact: training rolls out with `TunerConfig.contact` ("smooth" by default: the
   differentiable pad-surface penalty contact of `vaufic_jax.contact`, no MJX collision in
   the graph); held-out evaluation with `TunerConfig.eval_contact` (None: the loop's
-  default, MuJoCo's constraint contact), so the tuned gains are judged under the contact
-  they were not trained on.
+  default), "mujoco" to judge the tuned gains under the contact they were not trained on.
 - Horizon: 12 s of simulated time per training rollout by default (`TunerConfig`), 20 s for
   evaluation. With Table I's rho_align(0) = 0 and rho_min = 0.001, rho_align rises
   logistically and the tool does not wipe for the first ~5 s: on two training curvatures
@@ -19,9 +18,10 @@
   contact transient, the ramp and 4 s of wiping at full stiffness.
 - Memory: `LoopConfig(checkpoint=True)`, a `jax.checkpoint` around every 1 kHz step, so
   reverse mode stores one loop carry per step and recomputes the step's intermediates.
-- Batch: `lax.map` over environments (a scan), not `vmap`, because the loop's vision capture
-  is a `lax.cond` on the step index, which vmap turns into a select that casts a depth frame
-  every step (~45x slower, measured); unbatched, the cond stays a branch.
+- Batch: the gradient and the held-out evaluation map environments with `lax.map` (one
+  reverse-mode tape at a time); CMA-ES's population vmaps (forward only), which the loop
+  allows: it keeps its step index unbatched, so the vision capture's `lax.cond` stays a
+  branch under vmap.
 - Vision: "jax" (depth frames cast against the height field and the JAX PCA pipeline) by
   default, so gamma sees the estimated local curvature l_s; "oracle" gives l_s = 0 and
   hence no gradient for gamma. No frame is released before 300 ms (the latency).
