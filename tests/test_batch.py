@@ -438,7 +438,7 @@ def cli_run(tmp_path_factory):
     cmd = [
         sys.executable, str(ROOT / "experiments" / "batch_eval.py"), "--n", "3", "--out",
         str(out), "--chunk", "4", "--vision", "oracle", "--duration", str(DURATION_S),
-        "--seed", str(SEED), "--devices", "2", "--no-progress",
+        "--seed", str(SEED), "--devices", "2", "--contact", CFG.contact, "--no-progress",
     ]  # fmt: skip
     env = dict(os.environ)
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900, cwd=ROOT)
