@@ -39,7 +39,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vaufic_jax import experiment, metrics, rollout, sensing
+from vaufic_jax import experiment, metrics, passivity, rollout, sensing
 from vaufic_jax.batch import (
     REASONS,
     BatchConfig,
@@ -166,6 +166,8 @@ def _fake_rows():
         r.update({x: i != 5 for x in REASONS})
         r["success"] = i in (0, 2)
         r["force_mae_n"] = float(rng.uniform(0, 5))
+        r["passivity_excess_j"] = [0.0, 0.0, 0.0, 0.5, 0.2, math.nan][i]
+        r["ledger_var_spring_injected_j"] = r["ledger_force_loop_injected_j"] = 1.0
         rows.append(r)
     return rows
 
@@ -184,6 +186,9 @@ def test_summary_counts_rates_and_distributions():
     assert s["per_kind"]["bump"]["n"] == 3 and s["per_kind"]["bump"]["n_success"] == 1
     assert s["per_kind"]["step"]["n_setup_failed"] == 1
     assert s["tank_min_margin_low_j"]["force"] == pytest.approx(-0.5)
+    p = s["passivity"]
+    assert (p["n_checked"], p["n_excess"], p["max_excess_index"]) == (5, 2, 3)
+    assert p["max_excess_j"] == 0.5 and p["var_spring_injected_j"] == 5.0
     good = np.array([rows[i]["force_mae_n"] for i in range(4)])  # ran and did not fail
     d = s["distributions"]["force_mae_n"]
     assert d["n"] == 4
@@ -227,7 +232,7 @@ def _fake_chunk(indices: np.ndarray, size: int):
         setup_attempt=z.astype(np.int32), start_pad_clearance_m=z + 0.01,
         setup_code=z.astype(np.int32),
     )  # fmt: skip
-    out = {k: z + 1.0 for k in (*metrics.METRIC_NAMES, *metrics.LEDGER_NAMES)}
+    out = {k: z + 1.0 for k in (*metrics.METRIC_NAMES, *passivity.LEDGER_NAMES)}
     out.update({k: np.ones(size, bool) for k in (*REASONS, "success")})
     out.update({k: np.zeros(size, bool) for k in ("failed", "tank_impedance_crossed",
                                                    "tank_force_crossed")})  # fmt: skip
@@ -290,7 +295,7 @@ def test_rows_have_every_column_and_no_failure(run4):
     assert [r["index"] for r in rows] == list(range(N_ENVS))
     cols = set(rows[0])
     assert all(set(r) == cols for r in rows)
-    assert set(metrics.METRIC_NAMES) <= cols and set(metrics.LEDGER_NAMES) <= cols
+    assert set(metrics.METRIC_NAMES) <= cols and set(passivity.LEDGER_NAMES) <= cols
     assert {"alignment_mean_deg", "tank_force_crossed", "failure_reason", "q0_j7_rad"} <= cols
     for r in rows:
         assert not r["setup_failed"] and not r["failed"] and r["ok_no_failure"], r
@@ -408,7 +413,7 @@ def test_rows_match_todays_path_on_the_same_surfaces_and_starts(cache, run4, env
     traj = jax.device_get(fn(make_params(), scene, envs.key))
     dev = jax.device_get(jax.jit(jax.vmap(metrics.trajectory_metrics_jax))(traj))
     for i in range(N_ENVS):
-        tr = rollout.Trajectory(**{k: np.asarray(v)[i] for k, v in vars(traj).items()})
+        tr = jax.tree.map(lambda a, i=i: np.asarray(a)[i], traj)
         today = metrics.flat_metrics(metrics.trajectory_metrics(tr))
         today.pop("failed")
         same = {k: float(dev[k][i]) for k in today}

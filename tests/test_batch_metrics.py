@@ -23,7 +23,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
-from vaufic_jax import metrics, robot, rollout, so3
+from vaufic_jax import metrics, passivity, robot, rollout, so3
 from vaufic_jax.batch import checks
 from vaufic_jax.batch.config import SuccessCriteria
 from vaufic_jax.controller import make_params
@@ -146,25 +146,41 @@ def test_no_contact_gives_nan_where_numpy_gives_none():
 # ------------------------------------------------------------------------------------ ledger
 
 
-def test_tank_ledger_balances_and_margins():
+def _books(tr: dict, S0=(24.5, 2.0)) -> passivity.PassivityLedger:
+    """A ledger whose lowest / highest levels are those of the recorded traces (and the
+    initial levels), flows zero: what the checks read from it."""
+    z = np.float32(0.0)
+    acc = [
+        passivity.TankAccount(
+            stored_j=z,
+            released_j=z,
+            discarded_j=z,
+            min_j=np.float32(min(s0, np.min(S))),
+            max_j=np.float32(max(s0, np.max(S))),
+        )
+        for S, s0 in ((tr["S_ti_j"], S0[0]), (tr["S_tf_j"], S0[1]))
+    ]
+    return passivity.PassivityLedger(z, z, z, z, z, *acc)
+
+
+def test_ledger_row_margins_and_excess():
+    """The row's margins and excess from the books' lowest and highest levels; excess only
+    below the lower limit, summed over both tanks."""
     tr = synthetic("random", seed=5)
-    p = make_params()
     lim = (1.0, 32.0, 1.0, 2.0)
-    led = jax.device_get(
-        jax.jit(metrics.tank_ledger_jax)(rollout.Trajectory(**tr), p.S_ti_0_j, p.S_tf_0_j, lim)
+    books = _books(tr)
+    row = jax.device_get(
+        jax.jit(passivity.ledger_row)(books, (tr["S_ti_j"][-1], tr["S_tf_j"][-1]), (24.5, 2.0), lim)
     )
-    for tank, S, S0 in (("impedance", tr["S_ti_j"], 24.5), ("force", tr["S_tf_j"], 2.0)):
-        levels = np.concatenate([[S0], S.astype(np.float64)])
-        d = np.diff(levels)
-        assert led[f"tank_{tank}_initial_j"] == pytest.approx(S0)
-        assert led[f"tank_{tank}_final_j"] == pytest.approx(S[-1])
-        assert led[f"tank_{tank}_drawn_j"] == pytest.approx(-d[d < 0].sum(), rel=F32_RTOL)
-        assert led[f"tank_{tank}_returned_j"] == pytest.approx(d[d > 0].sum(), rel=F32_RTOL)
-        # final - initial = returned - drawn (the ledger balances)
-        net = led[f"tank_{tank}_returned_j"] - led[f"tank_{tank}_drawn_j"]
-        assert net == pytest.approx(S[-1] - S0, abs=1e-4)
-    assert led["tank_impedance_margin_low_j"] == pytest.approx(tr["S_ti_j"].min() - 1.0)
-    assert led["tank_force_margin_high_j"] == pytest.approx(2.0 - tr["S_tf_j"].max())
+    assert set(row) == set(passivity.LEDGER_NAMES)
+    assert row["tank_impedance_initial_j"] == 24.5 and row["tank_force_final_j"] == tr["S_tf_j"][-1]
+    assert row["tank_impedance_margin_low_j"] == pytest.approx(min(24.5, tr["S_ti_j"].min()) - 1.0)
+    assert row["tank_force_margin_high_j"] == pytest.approx(0.0)  # S_tf starts at its 2 J max
+    assert row["passivity_excess_j"] == 0.0
+    low = books.replace(impedance=books.impedance.replace(min_j=np.float32(0.25)))
+    row = jax.device_get(passivity.ledger_row(low, (1.0, 2.0), (24.5, 2.0), lim))
+    assert row["tank_impedance_excess_j"] == pytest.approx(0.75)
+    assert row["passivity_excess_j"] == pytest.approx(0.75)
 
 
 # ------------------------------------------------------------------------------------ checks
@@ -210,11 +226,12 @@ _LIM = checks.limits(SuccessCriteria(), make_params())
     ],
 )
 def test_success_reasons_flag_each_violation(edit, reason):
-    row = jax.device_get(_row(rollout.Trajectory(**_clean()), _LIM))
+    clean = _clean()
+    row = jax.device_get(_row(rollout.Trajectory(**clean, ledger=_books(clean)), _LIM))
     assert row["success"], {r: row[r] for r in checks.REASONS}
     tr = _clean()
     edit(tr)
-    row = jax.device_get(_row(rollout.Trajectory(**tr), _LIM))
+    row = jax.device_get(_row(rollout.Trajectory(**tr, ledger=_books(tr)), _LIM))
     assert not row[reason] and not row["success"]
     if reason == "ok_tanks":
         assert row["tank_impedance_crossed"] or row["tank_force_crossed"]

@@ -20,7 +20,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from vaufic_jax import controller as ctl
-from vaufic_jax import so3
+from vaufic_jax import passivity, so3
 from vaufic_jax.controller import monitor, realign, shaping, switches, tanks, ufic
 from vaufic_jax.controller.switches import EXACT, Smoothing
 from vaufic_jax.policy import WipingPolicy, paper_policy
@@ -355,6 +355,27 @@ def _injected_and_bound(params, state0, dt, out):
     return np.cumsum(acc["injected"]), bound, infos
 
 
+def _books(params, out, dts) -> passivity.PassivityLedger:
+    """The passivity ledger of a controller rollout, folded over its step infos."""
+    led0 = passivity.init(params.S_ti_0_j, params.S_tf_0_j)
+    step = lambda led, x: (passivity.update(led, x[0], x[1]), None)  # noqa: E731
+    return jax.lax.scan(step, led0, (out[2], jnp.broadcast_to(dts, out[0].shape[:1])))[0]
+
+
+def _check_books_close(params, out, books, tol_j):
+    """S_T = S_0 + stored - released - discarded for both tanks; lowest / highest levels are
+    the trajectory's."""
+    states = out[1]
+    for S0, S, acc in (
+        (params.S_ti_0_j, states.S_ti_j, books.impedance),
+        (params.S_tf_0_j, states.S_tf_j, books.force),
+    ):
+        closing = float(S0) + float(acc.stored_j) - float(acc.released_j) - float(acc.discarded_j)
+        assert float(S[-1]) == pytest.approx(closing, abs=tol_j)
+        assert float(acc.min_j) == min(float(S0), float(np.min(S)))
+        assert float(acc.max_j) == max(float(S0), float(np.max(S)))
+
+
 def test_stiffness_variation_cycle_injects_energy_without_tanks(controller_fns):
     """Stretch the spring while rho_align is ~0 (misalignment), let rho_align rise to 1 while
     it is stretched, release it stiff: each cycle injects ~(1 - rho_low) K a^2 / 2 = 11 J (the
@@ -409,6 +430,22 @@ def test_stiffness_variation_cycle_injects_energy_without_tanks(controller_fns):
     )
     assert injected_g.max() <= bound_g + BALANCE_TOL_J, (injected_g.max(), bound_g)
     assert bound_g == pytest.approx(24.5, abs=1e-4)  # S_ti(0) - 1 J + S_tf(0) - 1 J: no credit
+    # The passivity ledger: guarded, the books close and nothing exceeds the tanks; unguarded,
+    # the impedance tank's books fall below S_min by what the spring injected beyond its
+    # 23.5 J (S_ti(0) - S_min, no damping credited here), computed from the ports' powers.
+    for name, opts in (("unguarded", UNGUARDED), ("guarded", GUARDED)):
+        out = controller_fns.rollout(opts)(params, state0, sensed, policy, dts)
+        books = _books(params, out, dts)
+        _check_books_close(params, out, books, BALANCE_TOL_J)
+        lim = (params.S_ti_min_j, params.S_ti_max_j, params.S_tf_min_j, params.S_tf_max_j)
+        S0 = (params.S_ti_0_j, params.S_tf_0_j)
+        row = passivity.ledger_row(books, (out[1].S_ti_j[-1], out[1].S_tf_j[-1]), S0, lim)
+        excess = float(row["passivity_excess_j"])
+        if name == "guarded":
+            assert excess <= passivity.EXCESS_TOL_J, excess
+        else:
+            want = results["unguarded"][0].max() - float(params.S_ti_0_j - params.S_ti_min_j)
+            assert want > 20.0 and excess == pytest.approx(want, abs=BALANCE_TOL_J), (excess, want)
 
 
 def test_contact_loss_force_loop_injects_energy_without_tanks(controller_fns):

@@ -517,6 +517,7 @@ OPTION_SETS = {
     "paper": dict(),
     "no_tanks": dict(use_tanks=False),
     "tactile_only_fixed_K": dict(use_vision=False, adaptive_stiffness=False),
+    "tactile_monitor_no_force_shaping": dict(monitor_vision_terms=False, force_shaping=False),
 }
 
 
@@ -525,8 +526,9 @@ def test_step_vs_reference_random(name, controller_fns):
     """`controller.step` vs `ref_step` on random parameters, policies, states and inputs."""
     opts = ctl.ControllerOptions(**OPTION_SETS[name])
     ref_kw = dict(
-        use_tanks=opts.use_tanks, adaptive=opts.adaptive_stiffness, use_vision=opts.use_vision
-    )
+        use_tanks=opts.use_tanks, adaptive=opts.adaptive_stiffness, use_vision=opts.use_vision,
+        monitor_vision=opts.monitor_vision_terms, force_shaping=opts.force_shaping,
+    )  # fmt: skip
     step = controller_fns.step(opts)
     triggered = 0
     for seed in range(N_RANDOM):
@@ -564,9 +566,8 @@ def _sequence_inputs(seed, n, dt, p0, R0):
 N_SEQ = 240  # shared with test_controller_properties.py (one rollout compile per options)
 
 
-def test_step_sequence_vs_reference(controller_fns):
-    """240 steps of random inputs: state trajectory (rho_align, integral, tanks) and the
-    re-alignment events of the JAX rollout (lax.scan) equal the reference loop's."""
+def _sequence_case():
+    """(dt, params, policy, p0, R0, state0, inputs) of the 240-step sequence tests."""
     dt = 0.005
     params = ctl.make_params(
         rho_min=0.05,
@@ -585,7 +586,13 @@ def test_step_sequence_vs_reference(controller_fns):
     )
     p0, R0 = np.array([0.5, 0.1, 0.3]), f32(rand_rot(np.random.default_rng(3), 1.0))
     state0 = ctl.init(params, jnp.asarray(p0, jnp.float32), jnp.asarray(R0, jnp.float32), policy)
-    seq = _sequence_inputs(7, N_SEQ, dt, p0, R0)
+    return dt, params, policy, state0, _sequence_inputs(7, N_SEQ, dt, p0, R0)
+
+
+def test_step_sequence_vs_reference(controller_fns):
+    """240 steps of random inputs: state trajectory (rho_align, integral, tanks) and the
+    re-alignment events of the JAX rollout (lax.scan) equal the reference loop's."""
+    dt, params, policy, state0, seq = _sequence_case()
     taus, states, _ = controller_fns.rollout(ctl.ControllerOptions())(
         params, state0, seq, policy, jnp.full(N_SEQ, dt, jnp.float32)
     )
@@ -616,3 +623,26 @@ def test_step_sequence_vs_reference(controller_fns):
     assert events_jax == events_ref
     assert len(events_ref) >= 3, events_ref
     assert min(regimes.values()) > 0, regimes
+
+
+def test_no_tanks_books_vs_reference(controller_fns):
+    """Without tanks the ports apply in full and the tanks only keep the books: on the same
+    240 steps the JAX levels follow the reference's energy-form books, below S_min too (the
+    sequence's depletion phases inject more than the impedance tank holds)."""
+    dt, params, policy, state0, seq = _sequence_case()
+    opts = ctl.ControllerOptions(use_tanks=False)
+    taus, states, infos = controller_fns.rollout(opts)(
+        params, state0, seq, policy, jnp.full(N_SEQ, dt, jnp.float32)
+    )
+    P, pol, st = to_np(params), to_np(policy), to_np(state0)
+    seq, states = jax.tree.map(np.asarray, seq), jax.tree.map(np.asarray, states)
+    S_ti_ref = []
+    for k in range(N_SEQ):
+        tau_r, st, _ = ref_step(P, st, to_np(at(seq, k)), pol, f32(dt), use_tanks=False)
+        S_ti_ref.append(st["S_ti_j"])
+        sk = at(states, k)
+        assert float(sk.S_ti_j) == pytest.approx(st["S_ti_j"], abs=SEQ_ENERGY_ATOL_J), k
+        assert float(sk.S_tf_j) == pytest.approx(st["S_tf_j"], abs=SEQ_ENERGY_ATOL_J), k
+        np.testing.assert_allclose(taus[k], tau_r, atol=SEQ_RTOL * max(np.abs(tau_r).max(), 1.0))
+    assert np.all(np.asarray(infos.sigma_i) == 1.0) and np.all(np.asarray(infos.sigma_f) == 1.0)
+    assert min(S_ti_ref) < P["S_ti_min_j"] - 1.0, min(S_ti_ref)  # the regime is visited

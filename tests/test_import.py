@@ -125,7 +125,8 @@ def test_float64_when_the_user_enables_x64():
         traj = jax.jit(
             lambda pa, sc, k: rollout.rollout(pa, sc, policy, k, model=model, config=config)
         )(params, scene, jax.random.PRNGKey(0))
-        out["rollout"] = {k: str(v.dtype) for k, v in vars(traj).items()}
+        leaves = jax.tree_util.tree_leaves_with_path(traj)
+        out["rollout"] = {jax.tree_util.keystr(p): str(v.dtype) for p, v in leaves}
         out["finite"] = bool(np.all(np.isfinite(traj.q))) and not bool(traj.failed)
         print(json.dumps(out))
     """
@@ -134,7 +135,7 @@ def test_float64_when_the_user_enables_x64():
     assert res["step"] == ["float64"]
     floats = {k: v for k, v in res["rollout"].items() if v.startswith("float")}
     assert set(floats.values()) == {"float64"}, floats
-    assert len(floats) >= 18  # every float field of the Trajectory
+    assert len(floats) >= 18 + 15  # every float field of the Trajectory and its ledger
     assert res["finite"]
 
 

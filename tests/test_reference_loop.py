@@ -96,7 +96,10 @@ def _run_both(duration_s: float, record_every: int, contact: str = "mujoco"):
     )
     m = rollout.put_model(cm)
     fn = jax.jit(lambda p, s, k: rollout.rollout(p, s, paper_policy(), k, model=m, config=cfg))
-    mj = {k: np.asarray(v) for k, v in vars(fn(params, scene, jax.random.PRNGKey(0))).items()}
+    # The reference loop keeps no passivity ledger (the books are checked per step against
+    # the numpy controller: test_controller_reference.py, test_controller_properties.py).
+    traj = vars(fn(params, scene, jax.random.PRNGKey(0)))
+    mj = {k: np.asarray(v) for k, v in traj.items() if k != "ledger"}
     ref = reference_rollout_like(params, scene, paper_policy(), model=cm, config=cfg)
     return mj, ref
 

@@ -12,7 +12,7 @@ import pytest
 from mujoco import mjx
 from vaufic_jax.scenes import surfaces
 
-from vaufic_jax import controller, experiment, robot, rollout
+from vaufic_jax import controller, experiment, passivity, robot, rollout
 from vaufic_jax.policy import paper_policy
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -82,7 +82,8 @@ def test_healthy_env_runs_and_makes_contact(setup):
 def test_loop_runs_in_float32_by_default(setup):
     """Without jax_enable_x64 every float of the loop is float32 (float64 when the user
     enables x64: tests/test_import.py)."""
-    floats = {k: v.dtype for k, v in vars(setup["traj"]).items() if v.dtype.kind == "f"}
+    leaves = jax.tree_util.tree_leaves_with_path(setup["traj"])
+    floats = {jax.tree_util.keystr(k): v.dtype for k, v in leaves if v.dtype.kind == "f"}
     assert len(floats) >= 18 and set(floats.values()) == {np.dtype(np.float32)}, floats
 
 
@@ -90,6 +91,30 @@ def test_nan_env_is_flagged_and_frozen(setup):
     tr = setup["traj"]
     assert not tr.failed[0] and tr.failed[1]
     assert tr.fail_step[1] == 0 and tr.fail_step[0] == setup["cfg"].n_steps
+
+
+# The tanks' books over the 500 float32 steps: each step rounds the level (ulp(32 J) / 2 =
+# 1.9e-6 J) and three sums (<= ulp of a few J), so the books close within 500 * 4 * 1.9e-6 J.
+BOOKS_TOL_J = 4e-3
+
+
+def test_passivity_ledger_closes_over_the_loop(setup):
+    """Every step recorded here, so the ledger's lowest / highest levels are the recorded
+    ones; each tank's books close (S_T = S_0 + stored - released - discarded); the loop
+    stays within its tanks (no excess); the failed env's books stay at their start."""
+    tr = jax.tree.map(lambda a: a[0], setup["traj"])
+    p = controller.make_params()
+    led = tr.ledger
+    for S0, S, acc in ((p.S_ti_0_j, tr.S_ti_j, led.impedance), (p.S_tf_0_j, tr.S_tf_j, led.force)):
+        closing = float(S0) + float(acc.stored_j) - float(acc.released_j) - float(acc.discarded_j)
+        assert float(S[-1]) == pytest.approx(closing, abs=BOOKS_TOL_J)
+        assert float(acc.min_j) == min(float(S0), float(S.min()))
+        assert float(acc.max_j) == max(float(S0), float(S.max()))
+    assert float(led.force.released_j) > 0 and float(led.damping_j) > 0  # the ports worked
+    assert float(led.impedance.min_j) >= float(p.S_ti_min_j)
+    assert float(led.force.min_j) >= float(p.S_tf_min_j) - passivity.EXCESS_TOL_J
+    bad = jax.tree.map(lambda a: a[1], setup["traj"]).ledger
+    assert float(bad.damping_j) == 0.0 and float(bad.impedance.min_j) == float(p.S_ti_0_j)
 
 
 def test_vision_is_held_until_its_latency(setup):

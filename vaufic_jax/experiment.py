@@ -85,6 +85,7 @@ ABLATIONS: dict[str, ControllerOptions] = {
     "no_tanks": ControllerOptions(use_tanks=False),
     "constant_stiffness": ControllerOptions(adaptive_stiffness=False),
     "tactile_monitor": ControllerOptions(monitor_vision_terms=False),
+    "no_force_shaping": ControllerOptions(force_shaping=False),
 }
 
 

@@ -288,38 +288,3 @@ def trajectory_metrics_jax(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
     out = {k: jnp.asarray(out[k], t.dtype) for k in METRIC_NAMES}
     out["failed"] = jnp.asarray(traj.failed, bool)
     return out
-
-
-# The passivity ledger of one environment, from the recorded tank levels (J).
-LEDGER_NAMES: tuple[str, ...] = tuple(
-    f"tank_{tank}_{what}"
-    for tank in ("impedance", "force")
-    for what in ("initial_j", "final_j", "drawn_j", "returned_j", "margin_low_j", "margin_high_j")
-)
-
-
-def tank_ledger_jax(traj: Any, S_ti_0_j, S_tf_0_j, limits_j) -> dict[str, Any]:
-    """Energy drawn from and returned to each tank, and how close it came to its limits.
-
-    limits_j: (S_ti_min, S_ti_max, S_tf_min, S_tf_max). Per tank, from the levels recorded
-    every `record_every` steps, starting at the initial level: drawn_j = sum of the decreases
-    between consecutive samples, returned_j = sum of the increases (so final - initial =
-    returned - drawn); margin_low_j = min level - lower limit (< 0: the limit was crossed at a
-    sample), margin_high_j = upper limit - max level. At the recorded resolution only: flows in
-    and out within one recording interval cancel, and a crossing between samples is not seen
-    (the tank's own discrete budget prevents one, `controller.tanks`).
-    """
-    out: dict[str, Any] = {}
-    for tank, S, S0, lo, hi in (
-        ("impedance", traj.S_ti_j, S_ti_0_j, limits_j[0], limits_j[1]),
-        ("force", traj.S_tf_j, S_tf_0_j, limits_j[2], limits_j[3]),
-    ):
-        levels = jnp.concatenate([jnp.reshape(jnp.asarray(S0, S.dtype), (1,)), S])
-        dS = jnp.diff(levels)
-        out[f"tank_{tank}_initial_j"] = levels[0]
-        out[f"tank_{tank}_final_j"] = levels[-1]
-        out[f"tank_{tank}_drawn_j"] = jnp.sum(jnp.maximum(-dS, 0.0))
-        out[f"tank_{tank}_returned_j"] = jnp.sum(jnp.maximum(dS, 0.0))
-        out[f"tank_{tank}_margin_low_j"] = _min(S) - lo
-        out[f"tank_{tank}_margin_high_j"] = hi - _max(S)
-    return {k: out[k] for k in LEDGER_NAMES}

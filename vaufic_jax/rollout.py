@@ -18,6 +18,9 @@ One step:
 Splitting mjx.step this way computes the forward pass once per step although the controller
 needs its kinematics before the torques are known.
 
+Every step also adds to the passivity ledger (`passivity`): the ports' work and each tank's
+books, exact per step, returned as `Trajectory.ledger`.
+
 An environment whose state turns non-finite or blows up is frozen at its last good state
 and flagged (`Trajectory.failed`); the rest of the batch goes on.
 """
@@ -28,7 +31,7 @@ import jax
 import jax.numpy as jnp
 from mujoco import mjx
 
-from vaufic_jax import robot, sensing
+from vaufic_jax import passivity, robot, sensing
 from vaufic_jax._pytree import pytree_dataclass, static_field
 from vaufic_jax.contact import ContactConfigError, SmoothContactParams, contact_model
 from vaufic_jax.controller import ControllerOptions, ControllerParams, Sensed
@@ -162,6 +165,9 @@ class Trajectory:
     in_contact: jnp.ndarray  # (n_rec,) bool: true normal force > 0.5 N
     failed: jnp.ndarray  # () bool: the state turned non-finite or blew up
     fail_step: jnp.ndarray  # () int32 (n_steps when not failed)
+    # The energy books, summed every step (no time axis); None in trajectories not made by
+    # `rollout` (synthetic ones in tests, the tuner's).
+    ledger: passivity.PassivityLedger | None = None
 
 
 @pytree_dataclass
@@ -170,6 +176,7 @@ class _Carry:
     ctrl: object  # ControllerState
     obs: sensing.ObserverState
     vis: VisionHold
+    ledger: passivity.PassivityLedger
     k: jnp.ndarray  # () int32 step index
     failed: jnp.ndarray
     fail_step: jnp.ndarray
@@ -214,7 +221,8 @@ def init_carry(params, scene: Scene, policy, key, m: mjx.Model, config: LoopConf
         pending_n_s_0=R @ z3, pending_l_s=jnp.zeros(()), pending_ok=jnp.asarray(False),
         release_step=jnp.asarray(-1, jnp.int32),
     )  # fmt: skip
-    return _Carry(d, ctrl, obs, vis, jnp.asarray(0, jnp.int32), jnp.asarray(False),
+    ledger = passivity.init(ctrl.S_ti_j, ctrl.S_tf_j)
+    return _Carry(d, ctrl, obs, vis, ledger, jnp.asarray(0, jnp.int32), jnp.asarray(False),
                   jnp.asarray(config.n_steps, jnp.int32))  # fmt: skip
 
 
@@ -276,9 +284,11 @@ def _env_step(params, scene, policy, key, m, config: LoopConfig, carry: _Carry):
     bad = ~(jnp.all(jnp.isfinite(d.qpos)) & jnp.all(jnp.isfinite(d.qvel)))
     bad = bad | jnp.any(jnp.abs(d.qvel) > _QVEL_BLOWUP_RAD_S) | ~jnp.all(jnp.isfinite(tau))
     failed = carry.failed | bad
+    ledger = passivity.update(carry.ledger, info, dt)
     new = _Carry(
-        d, ctrl, obs, vis, k + 1, failed, jnp.where(bad & ~carry.failed, k, carry.fail_step)
-    )
+        d, ctrl, obs, vis, ledger, k + 1, failed,
+        jnp.where(bad & ~carry.failed, k, carry.fail_step),
+    )  # fmt: skip
     # Freeze a failed environment at its last good state (its batch goes on).
     keep = jax.tree.map(lambda a, b: jnp.where(failed, a, b), carry, new)
     # k is set after the select: kept out of `where(failed, ...)` it stays unbatched under
@@ -317,7 +327,7 @@ def finish(recs: dict, scene: Scene, carry: _Carry) -> Trajectory:
     height = jax.vmap(lambda x: surfaces.height_0(scene.surface, x))(p)
     return Trajectory(
         **recs, surface_normal_0=normal, surface_height_m=height,
-        failed=carry.failed, fail_step=carry.fail_step,
+        failed=carry.failed, fail_step=carry.fail_step, ledger=carry.ledger,
     )  # fmt: skip
 
 

@@ -5,10 +5,10 @@
 Success (`SuccessCriteria`, every reason its own boolean `ok_*`): contact held (first contact
 within `max_first_contact_s`, contact loss fraction after it at most `max_contact_loss`), no
 failure (`Trajectory.failed` false and every recorded float finite), tank energies within their
-limits (plus `tank_tol_j`), joint positions within `robot.JOINT_POS_LIMITS_RAD` (plus
+limits (plus `tank_tol_j`; from the passivity ledger, i.e. at every step), joint positions within `robot.JOINT_POS_LIMITS_RAD` (plus
 `joint_pos_tol_rad`) and commanded torques within `robot.JOINT_TORQUE_LIMITS_NM` (plus
-`torque_tol_nm`). Limits are checked on the recorded samples (every `record_every` steps),
-not on every physics step.
+`torque_tol_nm`). Joint and torque limits are checked on the recorded samples (every
+`record_every` steps), not on every physics step.
 """
 
 from __future__ import annotations
@@ -19,7 +19,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from vaufic_jax import metrics, robot
+from vaufic_jax import metrics, passivity, robot
 from vaufic_jax.controller import ControllerParams
 
 from .config import SuccessCriteria
@@ -46,11 +46,14 @@ def limits(criteria: SuccessCriteria, params: ControllerParams) -> dict[str, jax
 
 
 def device_row(traj: Any, lim: dict[str, jax.Array]) -> dict[str, jax.Array]:
-    """Metrics (`metrics.METRIC_NAMES`), ledger (`metrics.LEDGER_NAMES`), `tank_*_crossed`,
+    """Metrics (`metrics.METRIC_NAMES`), ledger (`passivity.LEDGER_NAMES`), `tank_*_crossed`,
     the reasons (`REASONS`), `success` and `fail_step` of one environment's trajectory."""
     m = metrics.trajectory_metrics_jax(traj)
     tank_lim = (lim["S_ti_min_j"], lim["S_ti_max_j"], lim["S_tf_min_j"], lim["S_tf_max_j"])
-    ledger = metrics.tank_ledger_jax(traj, lim["S_ti_0_j"], lim["S_tf_0_j"], tank_lim)
+    ledger = passivity.ledger_row(
+        traj.ledger, (traj.S_ti_j[-1], traj.S_tf_j[-1]), (lim["S_ti_0_j"], lim["S_tf_0_j"]),
+        tank_lim,
+    )  # fmt: skip
     tol = lim["tank_tol_j"]
     crossed = {
         f"tank_{t}_crossed": (ledger[f"tank_{t}_margin_low_j"] < -tol)

@@ -3,7 +3,7 @@
 A row is one environment: who it is (index, seed, kind, start pose, keys, surface fields,
 q0 and the IK residual), whether it ran (`setup_failed` with `setup_error`, `chunk_crashed`),
 its metrics (`metrics.METRIC_NAMES`, the tuner's names), its tanks' ledger
-(`metrics.LEDGER_NAMES`, `tank_*_crossed`), the success reasons (`checks.REASONS`),
+(`passivity.LEDGER_NAMES`, `tank_*_crossed`), the success reasons (`checks.REASONS`),
 `success`, and `failure_reason`: "" for a success, else every reason it failed, "+"-joined.
 Every row has every column (nan / False where an environment did not run).
 """
@@ -18,7 +18,7 @@ from typing import Any
 
 import numpy as np
 
-from vaufic_jax import metrics, report
+from vaufic_jax import metrics, passivity, report
 from vaufic_jax.scenes import KINDS
 from vaufic_jax.scenes.surfaces import FIELDS as SURFACE_FIELDS
 
@@ -73,7 +73,7 @@ def _env_columns(envs: Any, j: int, cfg: BatchConfig) -> dict[str, Any]:
 def _outcome_columns(out: dict[str, np.ndarray] | None, j: int) -> dict[str, Any]:
     """Metrics, ledger, reasons of row j (None: the environment did not run)."""
     row: dict[str, Any] = {}
-    for name in (*metrics.METRIC_NAMES, *metrics.LEDGER_NAMES):
+    for name in (*metrics.METRIC_NAMES, *passivity.LEDGER_NAMES):
         row[name] = float("nan") if out is None else float(out[name][j])
     for name in _BOOL_OUT:
         row[name] = False if out is None else bool(out[name][j])
@@ -163,6 +163,24 @@ def _ran(rows):
     return [r for r in rows if not r["setup_failed"] and not r.get("chunk_crashed", False)]
 
 
+def passivity_summary(ran: list[dict[str, Any]]) -> dict[str, Any]:
+    """Over the environments that ran: how many injected more than the tanks allow
+    (`passivity_excess_j` > `passivity.EXCESS_TOL_J`), the largest excess [J] and the worst
+    environment, and the energy the ports injected in total [J] (`passivity` module)."""
+    ex = [(r["passivity_excess_j"], r["index"]) for r in ran]
+    ex = [e for e in ex if math.isfinite(e[0])]
+    worst = max(ex, default=(None, None))
+    return {
+        "n_excess": sum(e > passivity.EXCESS_TOL_J for e, _ in ex),
+        "excess_tol_j": passivity.EXCESS_TOL_J,
+        "n_checked": len(ex),
+        "max_excess_j": _json_float(worst[0]),
+        "max_excess_index": worst[1],
+        "var_spring_injected_j": _json_float(sum(r["ledger_var_spring_injected_j"] for r in ran)),
+        "force_loop_injected_j": _json_float(sum(r["ledger_force_loop_injected_j"] for r in ran)),
+    }
+
+
 def summarize(
     rows: list[dict[str, Any]], *, settings: dict | None = None, timing: dict | None = None
 ) -> dict[str, Any]:
@@ -223,6 +241,7 @@ def summarize(
         "success_rate": n_ok / len(rows) if rows else None,
         "success_rate_of_run": (sum(r["success"] for r in ran) / len(ran)) if ran else None,
         "tank_min_margin_low_j": margins,
+        "passivity": passivity_summary(ran),
         "per_kind": kinds,
         "distributions": dist,
         "settings": settings or {},

@@ -156,12 +156,15 @@ def _validate(p: dict[str, np.ndarray]) -> None:
 class ControllerOptions:
     """Static switches of the controller (ablations and the exact/smooth law).
 
-    use_tanks: the two energy tanks (off: f = -K x~ - D xdot + rho_frc f_f, unguarded).
+    use_tanks: the two energy tanks (off: f = -K x~ - D xdot + rho_frc f_f, unguarded; the
+      tanks then only keep the books, so the ledger shows what they would have allowed).
     adaptive_stiffness: the alignment monitor shapes K (off: rho_align held at 1).
     use_vision: vision terms in the monitor and re-alignment to the seen normal (off:
       theta = l_s = 0 and re-alignment keeps the current orientation: tactile only).
     monitor_vision_terms: include xi * theta + gamma * l_s in C (off: tactile-error-only
       monitor; re-alignment still uses the seen normal when use_vision).
+    force_shaping: rho_frc shapes the force loop (paper eq. rho_frc; off: rho_frc = 1, the
+      force loop pushes at full strength however far the surface is).
     smoothing: exact or smooth switches (see switches.Smoothing).
     """
 
@@ -169,4 +172,5 @@ class ControllerOptions:
     adaptive_stiffness: bool = static_field(default=True)
     use_vision: bool = static_field(default=True)
     monitor_vision_terms: bool = static_field(default=True)
+    force_shaping: bool = static_field(default=True)
     smoothing: Smoothing = static_field(default=Smoothing())

@@ -15,6 +15,11 @@ limit and 0 at it (beta = kappa). The paper asks for such smooth transitions wit
 giving them. On top, a discrete-time budget caps one step's draw at S - S_min, so the tank
 never crosses its lower limit even when one step's power exceeds what is left.
 
+Unguarded (the "no tanks" ablation, guarded=False): the port applies the requested power in
+full (sigma = 1, no budget) and the tank only keeps the books: the same balance, no lower
+limit, so S_t falls below S_min by exactly the energy the controller injected beyond what
+the tank would have allowed (the passivity ledger's excess, `rollout.PassivityLedger`).
+
 Damping credit: the paper credits xdot^T D xdot to both tanks. Energy dissipated once
 cannot be stored twice without breaking the combined passivity argument, so the damping
 power goes to the impedance tank as far as beta_i admits and the remainder
@@ -40,6 +45,8 @@ class TankStep:
     beta: jnp.ndarray  # () charging gate (kappa)
     injected_w: jnp.ndarray  # () power the tank's port injects into the robot [W]
     credit_w: jnp.ndarray  # () dissipated power credited to the tank [W]
+    paid_w: jnp.ndarray  # () power the tank pays for its port (< 0: the port charges it) [W]
+    discarded_w: jnp.ndarray  # () power the upper limit discards [W]
 
 
 @array_args
@@ -62,27 +69,39 @@ def _budget(sigma, draw_w, S_j, S_min_j, dt, sm: Smoothing):
     return sigma * jnp.clip(switches.minimum(1.0, ratio, sm), 0.0, 1.0)
 
 
+def _settle(S_j, credit_w, paid_w, S_max_j, dt) -> tuple[jnp.ndarray, jnp.ndarray]:
+    """(S_next, discarded_w): S + dt (credit - paid), clipped at the upper limit; what the
+    clip removes is returned as power, so S_next = S + dt (credit - paid - discarded)."""
+    S_free = S_j + dt * (credit_w - paid_w)
+    S_next = jnp.minimum(S_free, S_max_j)
+    return S_next, (S_free - S_next) / dt
+
+
 @array_args
 def impedance_tank(
-    S_j, P_var_w, P_damp_w, S_min_j, S_max_j, band_j, dt: float, sm: Smoothing
+    S_j, P_var_w, P_damp_w, S_min_j, S_max_j, band_j, dt: float, sm: Smoothing, guarded=True
 ) -> TankStep:
     """Impedance tank guarding the variable stiffness K_var = rho_align K_max.
 
     P_var_w = xdot^T f_var,req, the power the unguarded variable spring force
     f_var,req = -K_var x~ would inject. The port applies sigma f_var,req (final law:
     -sigma(S_t,i) rho_align K_max x~) and dS/dt = beta_i xdot^T D xdot - sigma P_var.
+    guarded (a static Python bool): False keeps the books only (sigma = 1, module doc).
     """
     sigma, beta = valves(S_j, S_min_j, S_max_j, band_j)
-    sigma = _budget(sigma, P_var_w, S_j, S_min_j, dt, sm)
+    if guarded:
+        sigma = _budget(sigma, P_var_w, S_j, S_min_j, dt, sm)
+    else:
+        sigma = jnp.ones_like(sigma)
     injected = sigma * P_var_w
     credit = beta * P_damp_w
-    S_next = jnp.minimum(S_j + dt * (credit - injected), S_max_j)
-    return TankStep(S_next, sigma, beta, injected, credit)
+    S_next, discarded = _settle(S_j, credit, injected, S_max_j, dt)
+    return TankStep(S_next, sigma, beta, injected, credit, injected, discarded)
 
 
 @array_args
 def force_tank(
-    S_j, P_f_w, P_damp_w, S_min_j, S_max_j, band_j, dt: float, sm: Smoothing
+    S_j, P_f_w, P_damp_w, S_min_j, S_max_j, band_j, dt: float, sm: Smoothing, guarded=True
 ) -> tuple[TankStep, jnp.ndarray, jnp.ndarray]:
     """Force tank guarding the force controller; returns (step, lambda, gain).
 
@@ -92,14 +111,19 @@ def force_tank(
     full, the absorbed power and the credited damping charge the tank through beta_f);
     otherwise it is applied through the valve and paid from the tank. The law's factor is
     gain = lambda + sigma(S_t,f) (1 - lambda) (paper: final law of Sec. II-C, Case I).
+    guarded (a static Python bool): False keeps the books only (sigma = 1, module doc).
     """
     lam = switches.heaviside(-P_f_w / _POWER_SCALE_W, sm)
     sigma, beta = valves(S_j, S_min_j, S_max_j, band_j)
-    sigma = _budget(sigma, (1.0 - lam) * P_f_w, S_j, S_min_j, dt, sm)
+    if guarded:
+        sigma = _budget(sigma, (1.0 - lam) * P_f_w, S_j, S_min_j, dt, sm)
+    else:
+        sigma = jnp.ones_like(sigma)
     injected = (lam + sigma * (1.0 - lam)) * P_f_w
     credit = lam * beta * (P_damp_w - P_f_w)
     # Energy the tank pays: its valve share; the lambda share absorbs (P_f < 0) and is
     # credited through beta above.
     paid = sigma * (1.0 - lam) * P_f_w
-    S_next = jnp.minimum(S_j + dt * (credit - paid), S_max_j)
-    return TankStep(S_next, sigma, beta, injected, credit), lam, lam + sigma * (1.0 - lam)
+    S_next, discarded = _settle(S_j, credit, paid, S_max_j, dt)
+    step = TankStep(S_next, sigma, beta, injected, credit, paid, discarded)
+    return step, lam, lam + sigma * (1.0 - lam)

@@ -78,6 +78,8 @@ class ControlInfo:
     P_var_w: jnp.ndarray  # () power the guarded variable spring injects [W]
     P_force_w: jnp.ndarray  # () power the guarded force loop injects [W]
     P_damp_w: jnp.ndarray  # () damping power xdot^T D xdot [W]
+    tank_i: tanks.TankStep  # the impedance tank's step (its flows: the passivity ledger)
+    tank_f: tanks.TankStep  # the force tank's step
 
 
 def _blk(R: jnp.ndarray, w: jnp.ndarray) -> jnp.ndarray:
@@ -159,6 +161,8 @@ def step(
         rho_next = state.rho_align
     f_d_ee = policy.force_ee_at(t)
     r_frc = shaping.rho_frc(f_d_ee, x_err, params.delta_c, sm)
+    if not options.force_shaping:
+        r_frc = jnp.ones_like(r_frc)
 
     # Impedance: constant rotational spring, variable translational spring, damping.
     Lambda_ee = jnp.zeros((6, 6), R.dtype)
@@ -178,22 +182,19 @@ def step(
     )
     f_force_req = r_frc * f_f_ee
 
-    # Energy tanks.
-    if options.use_tanks:
-        ti = tanks.impedance_tank(
-            state.S_ti_j, jnp.dot(v_ee, f_var_req), P_damp,
-            params.S_ti_min_j, params.S_ti_max_j, params.valve_band_j, dt, sm,
-        )  # fmt: skip
-        tf, lam, gain_f = tanks.force_tank(
-            state.S_tf_j, jnp.dot(v_ee, f_force_req), (1.0 - ti.beta) * P_damp,
-            params.S_tf_min_j, params.S_tf_max_j, params.valve_band_j, dt, sm,
-        )  # fmt: skip
-        sigma_i, S_ti, S_tf = ti.sigma, ti.S_next_j, tf.S_next_j
-        sigma_f, beta_i, beta_f = tf.sigma, ti.beta, tf.beta
-    else:
-        one = jnp.ones_like(rho)
-        sigma_i = sigma_f = beta_i = beta_f = lam = gain_f = one
-        S_ti, S_tf = state.S_ti_j, state.S_tf_j
+    # Energy tanks (without them, options.use_tanks = False, they only keep the books).
+    ti = tanks.impedance_tank(
+        state.S_ti_j, jnp.dot(v_ee, f_var_req), P_damp,
+        params.S_ti_min_j, params.S_ti_max_j, params.valve_band_j, dt, sm,
+        guarded=options.use_tanks,
+    )  # fmt: skip
+    tf, lam, gain_f = tanks.force_tank(
+        state.S_tf_j, jnp.dot(v_ee, f_force_req), (1.0 - ti.beta) * P_damp,
+        params.S_tf_min_j, params.S_tf_max_j, params.valve_band_j, dt, sm,
+        guarded=options.use_tanks,
+    )  # fmt: skip
+    sigma_i, S_ti, S_tf = ti.sigma, ti.S_next_j, tf.S_next_j
+    sigma_f, beta_i, beta_f = tf.sigma, ti.beta, tf.beta
 
     f_var = sigma_i * f_var_req
     f_force = gain_f * f_force_req
@@ -231,5 +232,7 @@ def step(
         P_var_w=jnp.dot(v_ee, f_var),
         P_force_w=jnp.dot(v_ee, f_force),
         P_damp_w=P_damp,
+        tank_i=ti,
+        tank_f=tf,
     )
     return tau, new_state, info

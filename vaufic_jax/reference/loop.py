@@ -171,6 +171,7 @@ def reference_rollout(
         adaptive=options.adaptive_stiffness,
         use_vision=options.use_vision,
         monitor_vision=options.monitor_vision_terms,
+        force_shaping=options.force_shaping,
     )
     K_O = np.broadcast_to(np.asarray(observer_gain_per_s, float), (nj,))
     bias = np.broadcast_to(np.asarray(torque_bias_nm, float), (nj,))

@@ -1,7 +1,8 @@
 """VA-UFIC (paper Sec. II) in plain float64 numpy, one step at a time: the reference controller.
 
     init(P, p_0_ee, R_0_ee, policy) -> state
-    step(P, state, sensed, policy, dt, *, use_tanks, adaptive, use_vision, monitor_vision)
+    step(P, state, sensed, policy, dt, *, use_tanks, adaptive, use_vision, monitor_vision,
+         force_shaping)
         -> (tau (7,), state, info)
 
 Everything is a dict of float64 arrays (`as_float64_dict` turns the library's pytrees into
@@ -21,7 +22,8 @@ closed loop). The readings:
 - the tanks in the paper's x_t coordinates with the Dirac ports, mapped to energy by
   dS = x_t dx_t; valves are C1 cosine ramps of width valve_band_j; a per-step budget caps
   one step's draw at S - S_min; the damping power is credited once (impedance tank as far as
-  beta_i admits, the rest to the force tank); the upper limit clips;
+  beta_i admits, the rest to the force tank); the upper limit clips; without tanks the ports
+  apply in full and the tanks only keep the books in energy form, with no lower limit;
 - re-alignment when rho_align <= realign_rho: desired translation reset to the actual one
   while triggered; a rotation from the commanded orientation to the one built from the seen
   normal starts when none is running and a normal is available, along the geodesic
@@ -253,6 +255,24 @@ def force_tank(S, v_0, f_req_0, P_damp_share, S_min, S_max, band, dt) -> dict[st
     )
 
 
+def books_without_tanks(st, P, v_0, f_var_req_0, f_req_0, P_damp, dt) -> tuple[dict, dict]:
+    """The tanks of the no-tanks ablation: both ports apply in full (sigma = 1, lambda-gain
+    1) and the tanks keep the books in energy form, dS = credit - paid, upper clip, no lower
+    limit (x = sqrt(2 S) is undefined once S < 0): S_min - S is then the energy injected
+    beyond what the tank would have allowed."""
+    P_var, P_f = v_0 @ f_var_req_0, v_0 @ f_req_0
+    _, beta_i = valves(st["S_ti_j"], P["S_ti_min_j"], P["S_ti_max_j"], P["valve_band_j"])
+    _, beta_f = valves(st["S_tf_j"], P["S_tf_min_j"], P["S_tf_max_j"], P["valve_band_j"])
+    lam = 1.0 if P_f < 0.0 else 0.0
+    credit_i = beta_i * P_damp
+    credit_f = lam * beta_f * ((1.0 - beta_i) * P_damp - P_f)
+    S_ti = min(st["S_ti_j"] + dt * (credit_i - P_var), P["S_ti_max_j"])
+    S_tf = min(st["S_tf_j"] + dt * (credit_f - (1.0 - lam) * P_f), P["S_tf_max_j"])
+    ti = dict(S_next=S_ti, sigma=1.0, beta=beta_i, credit=credit_i, capped=False)
+    tf = dict(S_next=S_tf, sigma=1.0, beta=beta_f, lam=lam, gain=1.0, credit=credit_f, capped=False)
+    return ti, tf
+
+
 # --------------------------------------------------------------------------------------------
 # Re-alignment (Sec. II-B) and the policy (Sec. III-B)
 # --------------------------------------------------------------------------------------------
@@ -348,6 +368,7 @@ def step(
     adaptive: bool = True,
     use_vision: bool = True,
     monitor_vision: bool = True,
+    force_shaping: bool = True,
 ) -> tuple[Array, dict[str, Any], dict[str, Any]]:
     """One VA-UFIC step in the base frame: (tau (nv,) [N m], next state, info dict).
 
@@ -355,7 +376,8 @@ def step(
     (nv,) = qfrc_bias, f_ext_ee (6,) by the robot on the environment, n_s_0 (3,) held normal
     into the surface, l_s, vision_ok. Options (the library's ControllerOptions): use_tanks,
     adaptive (adaptive_stiffness; off: rho_align held at 1), use_vision (off: theta = l_s = 0,
-    no rotation), monitor_vision (monitor_vision_terms; off: C without xi theta + gamma l_s).
+    no rotation), monitor_vision (monitor_vision_terms; off: C without xi theta + gamma l_s),
+    force_shaping (off: rho_frc = 1).
     """
     R, t, p, v = s["R_0_ee"], s["t_s"], s["p_0_ee"], s["v_0_ee"]
     T = blk(R)
@@ -389,7 +411,7 @@ def step(
         T @ s["f_ext_ee"], e_0, theta_m, l_s_m, P["alpha"], P["xi"], P["gamma"], P["C_m"]
     )
     rho_next = rho_align_step(st["rho_align"], h, P["rho_min"], dt) if adaptive else st["rho_align"]
-    r_frc = rho_frc(f_d_ee, e_ee, P["delta_c"])
+    r_frc = rho_frc(f_d_ee, e_ee, P["delta_c"]) if force_shaping else 1.0
     D_0 = damping_0(P["K_max_ee"], P["damping_ratio"], s["Lambda_0"], R)
     K_var, K_const = stiffness_0(rho, P["K_max_ee"], R)
     f_const = -K_const @ e_0 - D_0 @ v
@@ -412,10 +434,7 @@ def step(
             P["S_tf_min_j"], P["S_tf_max_j"], P["valve_band_j"], dt,
         )  # fmt: skip
     else:
-        ti = dict(S_next=st["S_ti_j"], sigma=1.0, beta=1.0, credit=0.0, capped=False)
-        tf = dict(
-            S_next=st["S_tf_j"], sigma=1.0, beta=1.0, lam=1.0, gain=1.0, credit=0.0, capped=False
-        )
+        ti, tf = books_without_tanks(st, P, v, f_var_req, f_force_req, P_damp, dt)
     f_var = ti["sigma"] * f_var_req
     f_force = tf["gain"] * f_force_req
     f_0 = f_const + f_var + f_force

@@ -1,0 +1,98 @@
+"""The ablation study's paired statistics (vaufic_jax.ablation), on synthetic rows."""
+
+import math
+
+import numpy as np
+import pytest
+
+from vaufic_jax import ablation
+
+
+def _rows(values, *, kind="flat", failed=(), setup_failed=(), success=None):
+    return [
+        dict(
+            index=i,
+            kind=kind,
+            force_true_rmse_settled_n=float(v),
+            failed=i in failed,
+            setup_failed=i in setup_failed,
+            success=(True if success is None else bool(success[i])),
+        )
+        for i, v in enumerate(values)
+    ]
+
+
+def test_paired_difference_is_per_environment():
+    """A shift that is small against the spread over environments but the same in each is
+    found by pairing: d = +0.1 everywhere, so the CI is +0.1 exactly."""
+    rng = np.random.default_rng(0)
+    base = rng.normal(5.0, 2.0, 300)
+    d = ablation.paired_difference(_rows(base), _rows(base + 0.1), "force_true_rmse_settled_n")
+    assert d.n == 300 and d.verdict == "worse"
+    assert d.mean == pytest.approx(0.1) and d.ci_low == pytest.approx(0.1)
+    assert d.ci_high == pytest.approx(0.1) and d.n_worse == 300 and d.n_better == 0
+    assert d.base_mean == pytest.approx(base.mean())
+
+
+def test_confidence_interval_covers_the_true_mean_and_decides():
+    """Noisy differences with mean 0: the 95 % bootstrap interval contains 0 in about 95 % of
+    200 independent studies (binomial: 190 +- 3 sd is 181..199); with mean 0.5 sd, n = 256,
+    the interval excludes 0 (the mean is 8 standard errors away)."""
+    rng = np.random.default_rng(1)
+    covered = 0
+    for k in range(200):
+        base = rng.normal(0, 1, 64)
+        other = base + rng.normal(0, 1, 64)
+        d = ablation.paired_difference(
+            _rows(base), _rows(other), "force_true_rmse_settled_n", n_boot=500, seed=k
+        )
+        covered += d.ci_low <= 0 <= d.ci_high
+    assert 175 <= covered <= 200, covered
+    base = rng.normal(0, 1, 256)
+    d = ablation.paired_difference(
+        _rows(base), _rows(base + rng.normal(0.5, 1, 256)), "force_true_rmse_settled_n"
+    )
+    assert d.verdict == "worse" and d.ci_low > 0.25
+
+
+def test_only_environments_both_ran_are_paired():
+    base = _rows([1.0, 2.0, 3.0, math.nan, 5.0], failed={1})
+    other = _rows([2.0, 9.0, 4.0, 1.0, 5.0], setup_failed={4})
+    d = ablation.paired_difference(base, other, "force_true_rmse_settled_n")
+    assert d.n == 2 and d.mean == pytest.approx(1.0)  # indices 0 and 2
+    # Failure counts every environment that ran, failed loop or not.
+    f = ablation.paired_difference(
+        _rows([0] * 4, success=[1, 1, 0, 1], failed={2}),
+        _rows([0] * 4, success=[0, 1, 0, 1]),
+        "failure",
+    )
+    assert f.n == 4 and f.mean == pytest.approx(0.25) and f.n_worse == 1
+
+
+def test_compare_groups_and_markdown():
+    base = _rows([1.0] * 10, kind="flat") + [
+        dict(r, index=r["index"] + 10) for r in _rows([1.0] * 10, kind="step")
+    ]
+    other = [dict(r) for r in base]
+    for r in other:
+        if r["kind"] == "step":
+            r["force_true_rmse_settled_n"] = 2.0
+    table = ablation.compare(
+        {"va_ufic": base, "no_tanks": other}, metrics=("force_true_rmse_settled_n",),
+        group_by="kind", n_boot=200,
+    )  # fmt: skip
+    assert set(table) == {"all", "flat", "step"}
+    assert table["flat"]["no_tanks"]["force_true_rmse_settled_n"].verdict == "no change"
+    assert table["step"]["no_tanks"]["force_true_rmse_settled_n"].mean == pytest.approx(1.0)
+    md = ablation.markdown(table, "step")
+    assert "no_tanks" in md and "**worse**" in md
+    js = ablation.to_json(table)
+    assert js["step"]["no_tanks"]["force_true_rmse_settled_n"]["verdict"] == "worse"
+
+
+def test_unknown_variants_are_clear_errors():
+    with pytest.raises(ablation.AblationError, match="unknown ablations"):
+        ablation.variants(("no_tanks", "no_brain"))
+    with pytest.raises(ablation.AblationError, match="no base"):
+        ablation.compare({"no_tanks": []})
+    assert list(ablation.variants(("no_tanks",))) == ["va_ufic", "no_tanks"]

@@ -1,0 +1,217 @@
+"""The ablation study: VA-UFIC against each ablation on the same environments, paired.
+
+    results = run_sampled(config, ablations)        {variant: rows} over sampled curvatures
+    table = compare(results, base="va_ufic")        paired differences with bootstrap CIs
+
+Every variant runs the same environments (environment i depends on (seed, i) alone, so the
+ablations differ from VA-UFIC only by the switch they turn off), and each metric is compared
+environment by environment: d_i = metric_i(ablation) - metric_i(VA-UFIC), over the
+environments where both ran without a loop failure and the metric is finite in both. The
+mean of d with its percentile-bootstrap confidence interval (resampling environments,
+`n_boot` resamples, seeded) says whether removing the mechanism changes the metric beyond
+what the spread over curvatures allows; the median and the counts of environments made
+worse / better say how the change is distributed.
+
+The metrics (`STUDY_METRICS`, lower is better for each): the true normal-force error once
+settled, the motion error after alignment (x and y), the alignment error in contact, the
+fraction of time out of contact, the first-contact impact peak, the passivity excess (the
+energy injected beyond what the tanks allow, `passivity`), and failure (1 - success).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+
+from vaufic_jax.controller import ControllerOptions
+from vaufic_jax.errors import Error
+from vaufic_jax.experiment import ABLATIONS
+
+BASE = "va_ufic"
+
+
+class AblationError(Error, ValueError):
+    """An unknown ablation or a study without its base variant."""
+
+
+# column -> (label, unit); every one is "lower is better".
+STUDY_METRICS: dict[str, tuple[str, str]] = {
+    "force_true_rmse_settled_n": ("true force RMSE, settled", "N"),
+    "motion_mae_after_align_x_mm": ("motion MAE x after alignment", "mm"),
+    "motion_mae_after_align_y_mm": ("motion MAE y after alignment", "mm"),
+    "alignment_mean_deg": ("alignment error in contact", "deg"),
+    "contact_loss_fraction": ("time out of contact", "fraction"),
+    "impact_peak_n": ("first-contact impact peak", "N"),
+    "passivity_excess_j": ("energy beyond the tanks", "J"),
+    "failure": ("failure (1 - success)", "fraction"),
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class PairedDifference:
+    """d = ablation - base over n paired environments (lower is better for every metric)."""
+
+    n: int
+    mean: float
+    ci_low: float
+    ci_high: float
+    median: float
+    n_worse: int  # d > 0
+    n_better: int  # d < 0
+    base_mean: float
+    other_mean: float
+
+    @property
+    def verdict(self) -> str:
+        """ "worse" / "better" when the CI excludes 0 on that side, else "no change"."""
+        if self.n and self.ci_low > 0:
+            return "worse"
+        if self.n and self.ci_high < 0:
+            return "better"
+        return "no change"
+
+
+def _value(row: Mapping[str, Any], column: str) -> float:
+    if column == "failure":
+        return 0.0 if row.get("success") else 1.0
+    v = row.get(column)
+    return float(v) if isinstance(v, int | float) else math.nan
+
+
+def _usable(row: Mapping[str, Any], column: str) -> bool:
+    """A row counts for a metric if the environment ran (failure counts every one that ran;
+    the other metrics only those without a loop failure)."""
+    if row.get("setup_failed") or row.get("chunk_crashed"):
+        return False
+    return column == "failure" or not row.get("failed", True)
+
+
+def paired_difference(
+    base_rows: list[Mapping[str, Any]],
+    other_rows: list[Mapping[str, Any]],
+    column: str,
+    *,
+    n_boot: int = 2000,
+    level: float = 0.95,
+    seed: int = 0,
+) -> PairedDifference:
+    """The paired difference of `column` between rows of the same environments (by "index")."""
+    base = {r["index"]: r for r in base_rows if _usable(r, column)}
+    pairs = [
+        (_value(base[r["index"]], column), _value(r, column))
+        for r in other_rows
+        if r["index"] in base and _usable(r, column)
+    ]
+    a = np.asarray([p for p in pairs if math.isfinite(p[0]) and math.isfinite(p[1])], float)
+    if a.size == 0:
+        nan = math.nan
+        return PairedDifference(0, nan, nan, nan, nan, 0, 0, nan, nan)
+    d = a[:, 1] - a[:, 0]
+    rng = np.random.default_rng(seed)
+    means = d[rng.integers(0, d.size, (n_boot, d.size))].mean(axis=1)
+    q = (1.0 - level) / 2.0
+    lo, hi = np.quantile(means, [q, 1.0 - q])
+    return PairedDifference(
+        n=int(d.size), mean=float(d.mean()), ci_low=float(lo), ci_high=float(hi),
+        median=float(np.median(d)), n_worse=int((d > 0).sum()), n_better=int((d < 0).sum()),
+        base_mean=float(a[:, 0].mean()), other_mean=float(a[:, 1].mean()),
+    )  # fmt: skip
+
+
+def compare(
+    results: Mapping[str, list[Mapping[str, Any]]],
+    *,
+    base: str = BASE,
+    metrics: tuple[str, ...] = tuple(STUDY_METRICS),
+    group_by: str | None = None,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> dict[str, dict[str, dict[str, PairedDifference]]]:
+    """{group: {variant: {metric: PairedDifference}}} of every variant against `base`; group
+    "all" plus, with group_by (a row column such as "kind" or "scenario"), one per value."""
+    if base not in results:
+        raise AblationError(f"the results have no base variant {base!r}: {tuple(results)}")
+    groups: dict[str, Any] = {"all": None}
+    if group_by is not None:
+        for g in sorted({str(r.get(group_by)) for r in results[base]}):
+            groups[g] = g
+    out: dict[str, dict[str, dict[str, PairedDifference]]] = {}
+    for name, g in groups.items():
+        sel = (lambda rows: rows) if g is None else (
+            lambda rows, g=g: [r for r in rows if str(r.get(group_by)) == g]
+        )  # fmt: skip
+        out[name] = {
+            v: {
+                m: paired_difference(sel(results[base]), sel(rows), m, n_boot=n_boot, seed=seed)
+                for m in metrics
+            }
+            for v, rows in results.items()
+            if v != base
+        }
+    return out
+
+
+def variants(names: tuple[str, ...] | None = None) -> dict[str, ControllerOptions]:
+    """The study's variants (`experiment.ABLATIONS`, VA-UFIC first); names selects some."""
+    names = tuple(ABLATIONS) if names is None else (BASE, *[n for n in names if n != BASE])
+    unknown = [n for n in names if n not in ABLATIONS]
+    if unknown:
+        raise AblationError(f"unknown ablations {unknown}; known: {tuple(ABLATIONS)}")
+    return {n: ABLATIONS[n] for n in names}
+
+
+def run_sampled(config, names: tuple[str, ...] | None = None, *, progress: bool = True):
+    """{variant: rows} of `batch.evaluate` with each variant's options on `config`'s
+    environments (one program cache: each variant compiles once)."""
+    from vaufic_jax import batch
+
+    cache = batch.ProgramCache()
+    out = {}
+    for name, opts in variants(names).items():
+        cfg = dataclasses.replace(config, options=opts)
+        out[name], _ = batch.evaluate(cfg, cache=cache, progress=progress)
+    return out
+
+
+def to_json(table: dict[str, dict[str, dict[str, PairedDifference]]]) -> dict:
+    """The comparison as JSON-able data (NaN as None), with each verdict."""
+
+    def f(x):
+        return None if isinstance(x, float) and not math.isfinite(x) else x
+
+    return {
+        g: {
+            v: {m: {**{k: f(x) for k, x in dataclasses.asdict(d).items()}, "verdict": d.verdict}
+                for m, d in ms.items()}
+            for v, ms in vs.items()
+        }
+        for g, vs in table.items()
+    }  # fmt: skip
+
+
+def markdown(table: dict[str, dict[str, dict[str, PairedDifference]]], group: str = "all") -> str:
+    """One table per group: rows = metrics, columns = variants; each cell the mean paired
+    difference [CI], marked worse / better where the CI excludes 0."""
+    vs = table[group]
+    names = list(vs)
+    mark = {"worse": " **worse**", "better": " *better*", "no change": ""}
+    lines = [
+        "| metric (ablation - VA-UFIC) | " + " | ".join(names) + " |",
+        "|---" * (len(names) + 1) + "|",
+    ]
+    for m, (label, unit) in STUDY_METRICS.items():
+        if m not in vs[names[0]]:
+            continue
+        cells = []
+        for v in names:
+            d = vs[v][m]
+            cells.append(
+                "n/a" if d.n == 0
+                else f"{d.mean:+.3g} [{d.ci_low:+.3g}, {d.ci_high:+.3g}]{mark[d.verdict]}"
+            )  # fmt: skip
+        lines.append(f"| {label} [{unit}] | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
