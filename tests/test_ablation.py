@@ -32,6 +32,9 @@ def test_paired_difference_is_per_environment():
     assert d.mean == pytest.approx(0.1) and d.ci_low == pytest.approx(0.1)
     assert d.ci_high == pytest.approx(0.1) and d.n_worse == 300 and d.n_better == 0
     assert d.base_mean == pytest.approx(base.mean())
+    # A shift within the metric's resolution (0.05 N) is no change, however certain.
+    tiny = ablation.paired_difference(_rows(base), _rows(base + 1e-3), "force_true_rmse_settled_n")
+    assert tiny.ci_low > 0 and tiny.verdict == "no change"
 
 
 def test_confidence_interval_covers_the_true_mean_and_decides():

@@ -9,7 +9,7 @@ environment by environment: d_i = metric_i(ablation) - metric_i(VA-UFIC), over t
 environments where both ran without a loop failure and the metric is finite in both. The
 mean of d with its percentile-bootstrap confidence interval (resampling environments,
 `n_boot` resamples, seeded) says whether removing the mechanism changes the metric beyond
-what the spread over curvatures allows; the median and the counts of environments made
+what the spread over curvatures allows (and beyond the metric's resolution, STUDY_METRICS); the median and the counts of environments made
 worse / better say how the change is distributed.
 
 The metrics (`STUDY_METRICS`, lower is better for each): the true normal-force error once
@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from vaufic_jax import passivity
 from vaufic_jax.controller import ControllerOptions
 from vaufic_jax.errors import Error
 from vaufic_jax.experiment import ABLATIONS
@@ -38,16 +39,20 @@ class AblationError(Error, ValueError):
     """An unknown ablation or a study without its base variant."""
 
 
-# column -> (label, unit); every one is "lower is better".
-STUDY_METRICS: dict[str, tuple[str, str]] = {
-    "force_true_rmse_settled_n": ("true force RMSE, settled", "N"),
-    "motion_mae_after_align_x_mm": ("motion MAE x after alignment", "mm"),
-    "motion_mae_after_align_y_mm": ("motion MAE y after alignment", "mm"),
-    "alignment_mean_deg": ("alignment error in contact", "deg"),
-    "contact_loss_fraction": ("time out of contact", "fraction"),
-    "impact_peak_n": ("first-contact impact peak", "N"),
-    "passivity_excess_j": ("energy beyond the tanks", "J"),
-    "failure": ("failure (1 - success)", "fraction"),
+# column -> (label, unit, resolution); every one is "lower is better". A mean difference
+# within the resolution is called "no change" even when its CI excludes 0: below it lie the
+# float32 rounding of different programs (~1e-4 N, ~1e-5 deg measured between variants that
+# share a path) and differences no user would act on (ours: 0.05 N, 0.1 mm, 0.1 deg, 0.1 %
+# of the time, 1 N of impact, the ledger's EXCESS_TOL_J, one failure in a thousand).
+STUDY_METRICS: dict[str, tuple[str, str, float]] = {
+    "force_true_rmse_settled_n": ("true force RMSE, settled", "N", 0.05),
+    "motion_mae_after_align_x_mm": ("motion MAE x after alignment", "mm", 0.1),
+    "motion_mae_after_align_y_mm": ("motion MAE y after alignment", "mm", 0.1),
+    "alignment_mean_deg": ("alignment error in contact", "deg", 0.1),
+    "contact_loss_fraction": ("time out of contact", "fraction", 1e-3),
+    "impact_peak_n": ("first-contact impact peak", "N", 1.0),
+    "passivity_excess_j": ("energy beyond the tanks", "J", passivity.EXCESS_TOL_J),
+    "failure": ("failure (1 - success)", "fraction", 1e-3),
 }
 
 
@@ -64,13 +69,15 @@ class PairedDifference:
     n_better: int  # d < 0
     base_mean: float
     other_mean: float
+    resolution: float = 0.0  # |mean| at or below this is "no change" (STUDY_METRICS)
 
     @property
     def verdict(self) -> str:
-        """ "worse" / "better" when the CI excludes 0 on that side, else "no change"."""
-        if self.n and self.ci_low > 0:
+        """ "worse" / "better" when the CI excludes 0 on that side and the mean exceeds the
+        resolution, else "no change"."""
+        if self.n and self.ci_low > 0 and self.mean > self.resolution:
             return "worse"
-        if self.n and self.ci_high < 0:
+        if self.n and self.ci_high < 0 and -self.mean > self.resolution:
             return "better"
         return "no change"
 
@@ -107,9 +114,10 @@ def paired_difference(
         if r["index"] in base and _usable(r, column)
     ]
     a = np.asarray([p for p in pairs if math.isfinite(p[0]) and math.isfinite(p[1])], float)
+    res = STUDY_METRICS[column][2] if column in STUDY_METRICS else 0.0
     if a.size == 0:
         nan = math.nan
-        return PairedDifference(0, nan, nan, nan, nan, 0, 0, nan, nan)
+        return PairedDifference(0, nan, nan, nan, nan, 0, 0, nan, nan, res)
     d = a[:, 1] - a[:, 0]
     rng = np.random.default_rng(seed)
     means = d[rng.integers(0, d.size, (n_boot, d.size))].mean(axis=1)
@@ -118,7 +126,7 @@ def paired_difference(
     return PairedDifference(
         n=int(d.size), mean=float(d.mean()), ci_low=float(lo), ci_high=float(hi),
         median=float(np.median(d)), n_worse=int((d > 0).sum()), n_better=int((d < 0).sum()),
-        base_mean=float(a[:, 0].mean()), other_mean=float(a[:, 1].mean()),
+        base_mean=float(a[:, 0].mean()), other_mean=float(a[:, 1].mean()), resolution=res,
     )  # fmt: skip
 
 
@@ -203,7 +211,7 @@ def markdown(table: dict[str, dict[str, dict[str, PairedDifference]]], group: st
         "| metric (ablation - VA-UFIC) | " + " | ".join(names) + " |",
         "|---" * (len(names) + 1) + "|",
     ]
-    for m, (label, unit) in STUDY_METRICS.items():
+    for m, (label, unit, _) in STUDY_METRICS.items():
         if m not in vs[names[0]]:
             continue
         cells = []

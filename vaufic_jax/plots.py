@@ -1,6 +1,7 @@
 """Figures of the paper's experiment (Figs. 2 and 3) from a `Trajectory`, of a tuning run
-(loss per step, held-out metrics, tuner against tuner), and the figure saver every module and
-script uses (matplotlib, Agg)."""
+(loss per step, held-out metrics, tuner against tuner), of the ablation study (paired
+differences with their CIs), and the figure saver every module and script uses (matplotlib,
+Agg)."""
 
 from __future__ import annotations
 
@@ -26,7 +27,8 @@ def save_figure(fig, path: pathlib.Path, dpi: int = 120) -> None:
 
 
 def _np(traj) -> dict[str, np.ndarray]:
-    return {k: np.asarray(v) for k, v in vars(traj).items()}
+    """The recorded time series of a `Trajectory` as numpy arrays (not its ledger)."""
+    return {k: np.asarray(v) for k, v in vars(traj).items() if k != "ledger"}
 
 
 def plot_yz(traj, surface: surfaces.Surface, path: pathlib.Path, title: str = "") -> None:
@@ -185,4 +187,38 @@ def plot_tuner_comparison(out: dict[str, Any], path: pathlib.Path) -> None:
     axes[1].set_xlabel("wall-clock [s]")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
+    save_figure(fig, path)
+
+
+def plot_ablation(table: dict[str, dict[str, Any]], metrics: dict[str, tuple[str, str, float]],
+                  path: pathlib.Path, title: str = "") -> None:  # fmt: skip
+    """The ablation study: per metric, each ablation's mean paired difference to VA-UFIC with
+    its confidence interval (`ablation.compare`'s group); right of 0 is worse."""
+    names = list(table)
+    ms = [m for m in metrics if m in table[names[0]]]
+    cols = 4
+    rows = -(-len(ms) // cols)
+    fig, axes = plt.subplots(
+        rows, cols, figsize=(3.2 * cols, 0.35 * len(names) * rows + 1.2 * rows),
+        constrained_layout=True, squeeze=False,
+    )  # fmt: skip
+    y = np.arange(len(names))
+    for ax, m in zip(axes.flat, ms, strict=False):
+        d = [table[v][m] for v in names]
+        mean = np.array([x.mean for x in d])
+        lo, hi = np.array([x.ci_low for x in d]), np.array([x.ci_high for x in d])
+        colour = ["C3" if x.verdict == "worse" else "C2" if x.verdict == "better" else "0.5"
+                  for x in d]  # fmt: skip
+        ax.axvline(0.0, color="k", lw=0.6)
+        for yi, mi, l, h, c in zip(y, mean, lo, hi, colour, strict=True):
+            ax.errorbar(mi, yi, xerr=[[mi - l], [h - mi]], fmt="o", ms=3.5, color=c, capsize=3)
+        label, unit, _ = metrics[m]
+        ax.set_title(f"{label} [{unit}]", fontsize=8)
+        ax.set_yticks(y, names if ax in axes[:, 0] else [""] * len(names), fontsize=7)
+        ax.tick_params(axis="x", labelsize=7)
+        ax.invert_yaxis()
+    for ax in list(axes.flat)[len(ms) :]:
+        ax.set_visible(False)
+    fig.suptitle(title or "Ablation - VA-UFIC, paired over environments (95 % CI; red: worse)",
+                 fontsize=9)  # fmt: skip
     save_figure(fig, path)

@@ -23,6 +23,7 @@ from .environments import SETUP_REASONS, EnvBatch, envs_from_surfaces, make_envs
 from .reporting import (
     RowsWriter,
     metric_columns,
+    passivity_summary,
     per_kind_table,
     plot_distributions,
     summarize,
@@ -46,6 +47,7 @@ __all__ = [
     "evaluate_envs",
     "make_envs",
     "metric_columns",
+    "passivity_summary",
     "per_kind_table",
     "plot_distributions",
     "round_chunk",

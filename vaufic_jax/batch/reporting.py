@@ -163,10 +163,11 @@ def _ran(rows):
     return [r for r in rows if not r["setup_failed"] and not r.get("chunk_crashed", False)]
 
 
-def passivity_summary(ran: list[dict[str, Any]]) -> dict[str, Any]:
+def passivity_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     """Over the environments that ran: how many injected more than the tanks allow
     (`passivity_excess_j` > `passivity.EXCESS_TOL_J`), the largest excess [J] and the worst
     environment, and the energy the ports injected in total [J] (`passivity` module)."""
+    ran = _ran(rows)
     ex = [(r["passivity_excess_j"], r["index"]) for r in ran]
     ex = [e for e in ex if math.isfinite(e[0])]
     worst = max(ex, default=(None, None))
@@ -241,7 +242,7 @@ def summarize(
         "success_rate": n_ok / len(rows) if rows else None,
         "success_rate_of_run": (sum(r["success"] for r in ran) / len(ran)) if ran else None,
         "tank_min_margin_low_j": margins,
-        "passivity": passivity_summary(ran),
+        "passivity": passivity_summary(rows),
         "per_kind": kinds,
         "distributions": dist,
         "settings": settings or {},

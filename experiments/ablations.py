@@ -1,0 +1,103 @@
+"""The ablation study: VA-UFIC against each ablation, paired over N sampled curvatures.
+
+    python experiments/ablations.py --n 256 --out experiments/results/ablations_cpu
+
+Every variant (`experiment.ABLATIONS`: no vision, no tanks, constant stiffness, tactile-only
+monitor, no force shaping) runs the same N environments of `--seed` as VA-UFIC
+(`batch.evaluate`), and each metric is compared environment by environment with a bootstrap
+CI (`vaufic_jax.ablation`). Writes DIR/rows_<variant>.csv, DIR/study.json (settings, the
+paired differences over all environments and per surface kind, each variant's passivity
+counts, machine, times), DIR/study.md (the tables) and DIR/ablation_all.png (and one figure
+per kind with --figures-per-kind).
+"""
+
+import argparse
+import json
+import pathlib
+import sys
+import time
+
+import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
+
+# isort: split
+from vaufic_jax.scenes import KINDS
+
+from vaufic_jax import ablation, batch, plots, report
+from vaufic_jax.contact import CONTACT_MODELS
+from vaufic_jax.experiment import ABLATIONS
+from vaufic_jax.vision.modes import IN_LOOP_MODES
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--n", type=int, default=256, help="sampled curvatures")
+    ap.add_argument("--out", type=pathlib.Path, required=True)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--duration", type=float, default=20.0, help="s (the paper: 20)")
+    ap.add_argument("--vision", default="oracle", choices=IN_LOOP_MODES)
+    ap.add_argument("--contact", default=batch.BatchConfig.contact, choices=sorted(CONTACT_MODELS))
+    ap.add_argument("--chunk", type=int, default=None, help="envs per compiled chunk")
+    ap.add_argument("--kinds", default=",".join(KINDS), help="comma list of surface kinds")
+    ap.add_argument("--ablations", default=",".join(a for a in ABLATIONS if a != ablation.BASE),
+                    help="comma list of experiment.ABLATIONS to compare with va_ufic")  # fmt: skip
+    ap.add_argument("--n-boot", type=int, default=2000, help="bootstrap resamples")
+    ap.add_argument("--figures-per-kind", action="store_true")
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args()
+    config = batch.BatchConfig(
+        n=args.n, seed=args.seed, vision=args.vision, contact=args.contact,
+        duration_s=args.duration, chunk_size=args.chunk,
+        kinds=tuple(k.strip() for k in args.kinds.split(",") if k.strip()),
+    )  # fmt: skip
+    try:
+        config.validate()
+        names = tuple(a.strip() for a in args.ablations.split(",") if a.strip())
+        ablation.variants(names)
+    except (batch.BatchConfigError, ablation.AblationError) as e:
+        ap.error(str(e))
+    args.out.mkdir(parents=True, exist_ok=True)
+    t0 = time.perf_counter()
+    results = ablation.run_sampled(config, names, progress=not args.no_progress)
+    wall_s = time.perf_counter() - t0
+    for name, rows in results.items():
+        batch.write_rows_csv(rows, args.out / f"rows_{name}.csv")
+    table = ablation.compare(results, group_by="kind", n_boot=args.n_boot, seed=args.seed)
+    passivity = {v: batch.passivity_summary(rows) for v, rows in results.items()}
+    success = {v: sum(r["success"] for r in rows) / len(rows) for v, rows in results.items()}
+    mach = report.machine()
+    out = {
+        "settings": config.to_json(),
+        "ablations": {v: repr(ABLATIONS[v]) for v in results},
+        "metrics": ablation.STUDY_METRICS,
+        "success_rate": success,
+        "passivity": passivity,
+        "paired": ablation.to_json(table),
+        "wall_s": wall_s,
+        "machine": mach,
+        "date": mach["date"],
+        "command": "python experiments/ablations.py " + " ".join(sys.argv[1:]),
+    }
+    (args.out / "study.json").write_text(json.dumps(out, indent=2))
+    md = [f"# Ablation study: {args.n} curvatures x {args.duration:g} s, {args.vision} vision, "
+          f"{args.contact} contact ({mach['date']})", "",
+          "Mean paired difference (ablation - VA-UFIC) [95 % bootstrap CI]; lower is better "
+          "for every metric.", ""]  # fmt: skip
+    for g in table:
+        n = sum(1 for r in results[ablation.BASE] if g == "all" or r["kind"] == g)
+        md += [f"## {g} ({n} environments)", "", ablation.markdown(table, g), ""]
+    md += ["## Passivity (energy injected beyond what the tanks allow)", "",
+           "| variant | success | envs with excess | largest excess [J] |", "|---|---|---|---|"]  # fmt: skip
+    for v, p in passivity.items():
+        mx = "-" if p["max_excess_j"] is None else f"{p['max_excess_j']:.3g}"
+        md.append(f"| {v} | {success[v]:.1%} | {p['n_excess']} / {p['n_checked']} | {mx} |")
+    (args.out / "study.md").write_text("\n".join(md) + "\n")
+    groups = list(table) if args.figures_per_kind else ["all"]
+    for g in groups:
+        plots.plot_ablation(table[g], ablation.STUDY_METRICS, args.out / f"ablation_{g}.png",
+                            title=f"Ablation - VA-UFIC, {g}, paired (95 % CI; red: worse)")  # fmt: skip
+    print("\n".join(md))
+    print(f"wall {wall_s:.0f} s; wrote {args.out}")
+
+
+if __name__ == "__main__":
+    main()
