@@ -57,7 +57,8 @@ def main() -> None:
         ap.error(str(e))
     args.out.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
-    results = ablation.run_sampled(config, names, progress=not args.no_progress)
+    configs = ablation.ablation_configs(config, names)
+    results = ablation.run_variants(configs, progress=not args.no_progress)
     wall_s = time.perf_counter() - t0
     for name, rows in results.items():
         batch.write_rows_csv(rows, args.out / f"rows_{name}.csv")

@@ -1,7 +1,7 @@
 """The ablation study: VA-UFIC against each ablation on the same environments, paired.
 
-    results = run_sampled(config, ablations)        {variant: rows} over sampled curvatures
-    table = compare(results, base="va_ufic")        paired differences with bootstrap CIs
+    results = run_variants(ablation_configs(config))   {variant: rows}, sampled curvatures
+    table = compare(results, base="va_ufic")            paired differences with bootstrap CIs
 
 Every variant runs the same environments (environment i depends on (seed, i) alone, so the
 ablations differ from VA-UFIC only by the switch they turn off), and each metric is compared
@@ -172,17 +172,22 @@ def variants(names: tuple[str, ...] | None = None) -> dict[str, ControllerOption
     return {n: ABLATIONS[n] for n in names}
 
 
-def run_sampled(config, names: tuple[str, ...] | None = None, *, progress: bool = True):
-    """{variant: rows} of `batch.evaluate` with each variant's options on `config`'s
-    environments (one program cache: each variant compiles once)."""
+def ablation_configs(config, names: tuple[str, ...] | None = None) -> dict[str, Any]:
+    """{variant: `config` with that variant's controller options} (`variants`)."""
+    return {n: dataclasses.replace(config, options=o) for n, o in variants(names).items()}
+
+
+def run_variants(configs: Mapping[str, Any], *, progress: bool = True) -> dict[str, list]:
+    """{name: rows} of `batch.evaluate` for each named `BatchConfig` (one program cache: a
+    program two variants share compiles once). Give them the same n, seed, kinds and jitter
+    and their rows pair environment by environment."""
     from vaufic_jax import batch
 
     cache = batch.ProgramCache()
-    out = {}
-    for name, opts in variants(names).items():
-        cfg = dataclasses.replace(config, options=opts)
-        out[name], _ = batch.evaluate(cfg, cache=cache, progress=progress)
-    return out
+    return {
+        name: batch.evaluate(cfg, cache=cache, progress=progress)[0]
+        for name, cfg in configs.items()
+    }
 
 
 def to_json(table: dict[str, dict[str, dict[str, PairedDifference]]]) -> dict:
@@ -201,14 +206,18 @@ def to_json(table: dict[str, dict[str, dict[str, PairedDifference]]]) -> dict:
     }  # fmt: skip
 
 
-def markdown(table: dict[str, dict[str, dict[str, PairedDifference]]], group: str = "all") -> str:
+def markdown(
+    table: dict[str, dict[str, dict[str, PairedDifference]]],
+    group: str = "all",
+    difference: str = "ablation - VA-UFIC",
+) -> str:
     """One table per group: rows = metrics, columns = variants; each cell the mean paired
     difference [CI], marked worse / better where the CI excludes 0."""
     vs = table[group]
     names = list(vs)
     mark = {"worse": " **worse**", "better": " *better*", "no change": ""}
     lines = [
-        "| metric (ablation - VA-UFIC) | " + " | ".join(names) + " |",
+        f"| metric ({difference}) | " + " | ".join(names) + " |",
         "|---" * (len(names) + 1) + "|",
     ]
     for m, (label, unit, _) in STUDY_METRICS.items():
