@@ -109,17 +109,20 @@ def run(
     duration_s: float = 20.0,
     seed: int = 0,
     start: StartPose = StartPose(),
+    policy=None,
     progress=None,
 ):
     """One run of the experiment on `surface`: (trajectory, C model, host vision stats or None).
 
     vision: "open3d" (host pipeline beside the loop, as in the paper), "jax", "oracle", "none".
     contact: a model of `contact.CONTACT_MODELS` ("smooth" or "mujoco").
+    policy: a `policy.WipingPolicy` (default: the paper's).
     """
     from vaufic_jax import controller, rollout, rollout_host
     from vaufic_jax.policy import paper_policy
 
     params = controller.make_params() if params is None else params
+    policy = paper_policy() if policy is None else policy
     options = ControllerOptions() if options is None else options
     cm = model_for(surface)
     scene = make_scene(cm, surface, start)
@@ -129,15 +132,15 @@ def run(
             duration_s=duration_s, vision="external", options=options, contact=contact
         )
         traj, stats = rollout_host.rollout_host_vision(
-            params, scene, paper_policy(), key, model=cm, config=config, progress=progress
+            params, scene, policy, key, model=cm, config=config, progress=progress
         )
         return traj, cm, stats
     config = rollout.LoopConfig(
         duration_s=duration_s, vision=vision, options=options, contact=contact
     )
     m = rollout.put_model(cm)
-    fn = jax.jit(lambda p, s, k: rollout.rollout(p, s, paper_policy(), k, model=m, config=config))
-    return fn(params, scene, key), cm, None
+    fn = jax.jit(lambda p, s, pol, k: rollout.rollout(p, s, pol, k, model=m, config=config))
+    return fn(params, scene, policy, key), cm, None
 
 
 def run_batch(
@@ -150,13 +153,16 @@ def run_batch(
     duration_s: float = 20.0,
     seed: int = 0,
     start: StartPose = StartPose(),
+    policy=None,
 ):
     """The experiment on several surfaces in one vmapped rollout; returns the batched
-    trajectory (leading axis: surface)."""
+    trajectory (leading axis: surface). policy: one `policy.WipingPolicy` for all (default:
+    the paper's)."""
     from vaufic_jax import controller, rollout
     from vaufic_jax.policy import paper_policy
 
     params = controller.make_params() if params is None else params
+    policy = paper_policy() if policy is None else policy
     options = ControllerOptions() if options is None else options
     scenes = [make_scene(model_for(s), s, start) for s in surface_list]
     batch = jax.tree.map(lambda *a: jnp.stack(a), *scenes)
@@ -167,8 +173,8 @@ def run_batch(
     )
     fn = jax.jit(
         jax.vmap(
-            lambda p, s, k: rollout.rollout(p, s, paper_policy(), k, model=m, config=config),
-            in_axes=(None, 0, 0),
+            lambda p, s, pol, k: rollout.rollout(p, s, pol, k, model=m, config=config),
+            in_axes=(None, 0, None, 0),
         )
     )
-    return fn(params, batch, keys)
+    return fn(params, batch, policy, keys)

@@ -34,12 +34,23 @@ class WipingPolicy:
         return self.force_ee + 0.0 * t_s
 
 
-def paper_policy() -> WipingPolicy:
-    """The paper's wiping policy (Sec. III-B), in the library's float dtype (`_dtypes`)."""
+def wiping_policy(
+    force_z_n: float = 15.0,
+    radius_m: float = 0.04,
+    omega_rad_s: float = 2.0,
+    drift_m_s: float = -0.005,
+) -> WipingPolicy:
+    """A wiping policy pushing force_z_n along ee z (defaults: the paper's, Sec. III-B), in the
+    library's float dtype (`_dtypes`)."""
     f = default_float()
     return WipingPolicy(
-        force_ee=jnp.array([0.0, 0.0, 15.0, 0.0, 0.0, 0.0], f),
-        radius_m=jnp.asarray(0.04, f),
-        omega_rad_s=jnp.asarray(2.0, f),
-        drift_m_s=jnp.asarray(-0.005, f),
+        force_ee=jnp.array([0.0, 0.0, force_z_n, 0.0, 0.0, 0.0], f),
+        radius_m=jnp.asarray(radius_m, f),
+        omega_rad_s=jnp.asarray(omega_rad_s, f),
+        drift_m_s=jnp.asarray(drift_m_s, f),
     )
+
+
+def paper_policy() -> WipingPolicy:
+    """The paper's wiping policy (Sec. III-B), in the library's float dtype (`_dtypes`)."""
+    return wiping_policy()
