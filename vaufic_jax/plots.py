@@ -93,6 +93,60 @@ def plot_panels(traj, params: ControllerParams, path: pathlib.Path, title: str =
     save_figure(fig, path, dpi=150)
 
 
+def plot_scenario_panels(
+    traj, params: ControllerParams, path: pathlib.Path, realign_starts_s=(), title: str = ""
+) -> None:
+    """Fig. 3 for a scenario (vaufic_jax.scenarios): a) rho_align with the re-alignment
+    threshold, rho_frc; b) the re-alignment low-pass zeta (eq. zeta) and the seen angle theta
+    (eq. visual_error); c) the force along ee z, observer and true, against rho_frc f_d; d) both
+    tank levels with their limits. Dotted verticals: re-alignment starts."""
+    tr = _np(traj)
+    t = tr["t_s"]
+    fig, axs = plt.subplots(4, 1, figsize=(7, 8), sharex=True, constrained_layout=True)
+    a = axs[0]
+    a.plot(t, tr["rho_align"], label=r"$\rho_{align}$")
+    a.plot(t, tr["rho_frc"], label=r"$\rho_{frc}$")
+    a.axhline(float(params.realign_rho), color="k", ls="--", lw=0.8, label="re-alignment threshold")
+    a.set_ylabel("shaping [-]")
+    a.set_ylim(-0.05, 1.05)
+    a.legend(loc="lower left", fontsize=7)
+    b = axs[1]
+    b.plot(t, tr["zeta"], color="C2", label=r"$\zeta$ (re-alignment progress)")
+    b.set_ylabel(r"$\zeta$ [-]")
+    b.set_ylim(-0.05, 1.05)
+    b2 = b.twinx()
+    b2.plot(t, np.degrees(tr["theta_rad"]), color="C4", lw=0.8, label=r"$\theta$ (seen)")
+    b2.set_ylabel(r"$\theta$ [deg]")
+    lines = b.get_lines() + b2.get_lines()
+    b.legend(lines, [ln.get_label() for ln in lines], loc="lower right", fontsize=7)
+    c = axs[2]
+    c.plot(t, tr["rho_frc"] * tr["f_d_ee"][:, 2], "--", color="k", label=r"$\rho_{frc} f_d$")
+    c.plot(t, tr["f_ext_ee"][:, 2], color="C0", lw=0.8, label="measured (observer)")
+    c.plot(t, tr["f_true_ee"][:, 2], color="C1", lw=0.4, alpha=0.7, label="true contact force")
+    c.set_ylabel(r"$f_z^{ee}$ [N]")
+    c.set_ylim(-5, 45)
+    c.legend(loc="upper right", fontsize=7)
+    d = axs[3]
+    d.plot(t, tr["S_ti_j"], color="C0", label=r"$S_{t,i}$")
+    d.plot(t, tr["S_tf_j"], color="C1", label=r"$S_{t,f}$")
+    for v, col, ls in (
+        (params.S_ti_max_j, "C0", ":"), (params.S_ti_min_j, "C0", ":"),
+        (params.S_tf_max_j, "C1", "--"), (params.S_tf_min_j, "C1", "--"),
+    ):  # fmt: skip
+        d.axhline(float(v), color=col, ls=ls, lw=0.8)
+    d.set_yscale("log")
+    d.set_ylabel("tank energy [J]")
+    d.set_xlabel("t [s]")
+    d.legend(loc="upper right", fontsize=8)
+    for ax, tag in zip(axs, "abcd", strict=True):
+        for ts in realign_starts_s:
+            ax.axvline(ts, color="0.5", ls=":", lw=0.8)
+        ax.text(0.005, 0.92, f"{tag})", transform=ax.transAxes, fontsize=9, va="top")
+    if title:
+        fig.suptitle(title)
+    save_figure(fig, path, dpi=110)
+
+
 # ----------------------------------------------------------------------------------------------
 # Tuning (vaufic_jax.tuning)
 
