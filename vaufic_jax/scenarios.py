@@ -89,6 +89,8 @@ SCENARIOS: dict[str, Scenario] = {
             # 4.5 cm ledge, tanh width 2 cm (max slope 1.1), its foot 1 cm ahead of the pad.
             surface=lambda: _ledge(0.045, 0.03, 0.02),
             start=experiment.StartPose(tilt_deg=0.0, clearance_m=0.005),
+            # realign_rho 0.1, not 0.005: against a spring-limited misalignment rho_align
+            # settles where C ~ C_m, at 0.05 here, and never reaches 0.005 (docs/scenarios.md).
             params=dict(rho_align_0=1.0, realign_rho=0.1),
             exercises="mid-run misalignment: C > C_m against a ledge, rho_align falls, the robot "
             "re-aligns to the seen normal and rho_align recovers",
@@ -97,15 +99,16 @@ SCENARIOS: dict[str, Scenario] = {
         ),
         Scenario(
             name="edge_drop",
-            # Upper level 5.5 cm for y < 0.03 m, a 4.5 cm drop (tanh width 2.5 mm) beyond.
+            # Upper level 5.5 cm for y < 0.01 m, a 4.5 cm drop (tanh width 2.5 mm) beyond: the
+            # wiping circle (8 cm across) crosses the edge once the robot is aligned.
             surface=lambda: surfaces.step(
-                height_m=0.045, position_m=0.03, direction_angle_rad=math.pi / 2, offset_m=0.01
+                height_m=0.045, position_m=0.01, direction_angle_rad=math.pi / 2, offset_m=0.01
             ),
             start=experiment.StartPose(),
             exercises="contact lost over an edge and found again: rho_frc falls to 0, the force "
             "tank pays for the push towards the lower level",
-            checks="after the first contact, contact is lost and regained; rho_frc reaches 0; "
-            "S_t,f falls well below its start",
+            checks="after the first contact, contact is lost and regained, several times; "
+            "rho_frc reaches 0; S_t,f falls well below its start",
         ),
         Scenario(
             name="tilted_approach",
@@ -129,6 +132,7 @@ SCENARIOS: dict[str, Scenario] = {
             surface=surfaces.paper_surface,
             start=experiment.StartPose(),
             params=dict(x_ti_0=math.sqrt(3.0), x_tf_0=math.sqrt(2.3)),
+            duration_s=10.0,
             exercises="the tanks' lower valves: both tanks start near S_min, the stiffness "
             "rise and the approach drain them, sigma_i and sigma_f close",
             checks="both tank levels reach their valve band (sigma < 1) and stay there for a "
@@ -208,6 +212,7 @@ def mechanism_metrics(traj: Any, params: ControllerParams) -> dict[str, Any]:
     lost = ~after_c
     i_lost = int(np.argmax(lost)) if lost.any() else None
     regained = i_lost is not None and bool(after_c[i_lost:].any())
+    episodes = int(np.sum(np.diff(after_c.astype(np.int8)) == -1))
 
     aligned = rho >= ALIGNED_RHO
     i_a = int(np.argmax(aligned)) if aligned.any() else None
@@ -219,6 +224,7 @@ def mechanism_metrics(traj: Any, params: ControllerParams) -> dict[str, Any]:
         "contact_loss_fraction": float(lost.mean()) if after_c.size else 1.0,
         "contact_lost_s": float(t[i_c + i_lost]) if i_lost is not None else None,
         "contact_regained": regained,
+        "contact_loss_episodes": episodes,
         "contact_at_end": bool(contact[-1]),
         "rho_frc_min": float(tr["rho_frc"].min()),
         "rho_frc_min_at_s": float(t[np.argmin(tr["rho_frc"])]),
