@@ -190,6 +190,90 @@ def run_variants(configs: Mapping[str, Any], *, progress: bool = True) -> dict[s
     }
 
 
+@dataclasses.dataclass(frozen=True)
+class ScenarioStudy:
+    """The named scenarios (`scenarios.SCENARIOS`) as a paired study: each scenario in
+    `replicates` copies, its start pose jittered uniformly (+-jitter_xy_m along x and y,
+    +-jitter_tilt_deg of tilt; seeded) and its torque-sensor noise drawn per copy, so that a
+    difference between variants can be told from the scatter of a scenario's outcome. All
+    run `duration_s` (one compiled program per variant)."""
+
+    replicates: int = 16
+    seed: int = 0
+    jitter_xy_m: float = 0.002
+    jitter_tilt_deg: float = 2.0
+    observer_noise_nm: float = 0.05  # as batch.DEFAULT_OBSERVER_NOISE_NM
+    vision: str = "oracle"
+    contact: str = "smooth"
+    duration_s: float = 20.0
+
+
+def run_scenarios(
+    study: ScenarioStudy,
+    names: tuple[str, ...] | None = None,
+    variant_names: tuple[str, ...] | None = None,
+) -> dict[str, list[dict[str, Any]]]:
+    """{variant: rows} of the scenarios' replicates (columns as the batch rows: metrics,
+    ledger, reasons, success; plus "scenario" and "replicate"), every variant on the same
+    replicates (index = scenario position x replicates + replicate)."""
+    import jax
+    import jax.numpy as jnp
+
+    from vaufic_jax import experiment, robot, rollout, sensing
+    from vaufic_jax.batch import SuccessCriteria, checks
+    from vaufic_jax.scenarios import SCENARIOS
+
+    names = tuple(SCENARIOS) if names is None else names
+    unknown = [n for n in names if n not in SCENARIOS]
+    if unknown or study.replicates < 1:
+        raise AblationError(f"unknown scenarios {unknown} (known {tuple(SCENARIOS)}) or "
+                            f"replicates {study.replicates} < 1")  # fmt: skip
+    rng = np.random.default_rng(study.seed)
+    obs = sensing.observer_params(noise_std_nm=study.observer_noise_nm)
+    envs, meta, skipped = [], [], []
+    for k, name in enumerate(names):
+        sc = SCENARIOS[name]
+        surface, params, policy = sc.surface(), sc.make_params(), sc.make_policy()
+        model = experiment.model_for(surface)
+        for r in range(study.replicates):
+            dx, dy = rng.uniform(-study.jitter_xy_m, study.jitter_xy_m, 2)
+            dt = rng.uniform(-study.jitter_tilt_deg, study.jitter_tilt_deg)
+            x, y = sc.start.xy_s
+            start = dataclasses.replace(sc.start, xy_s=(x + dx, y + dy),
+                                        tilt_deg=sc.start.tilt_deg + dt)  # fmt: skip
+            index = k * study.replicates + r
+            row_meta = dict(index=index, scenario=name, replicate=r, kind=name)
+            try:
+                scene = experiment.make_scene(model, surface, start, observer=obs)
+            except robot.UnreachableError as e:
+                skipped.append(dict(row_meta, setup_failed=True, setup_error=str(e)))
+                continue
+            lim = checks.limits(SuccessCriteria(), params)
+            envs.append((params, scene, policy, lim))
+            meta.append(row_meta)
+    stack = lambda xs: jax.tree.map(lambda *a: jnp.stack(a), *xs)  # noqa: E731
+    p, s, pol, lim = (stack([e[i] for e in envs]) for i in range(4))
+    keys = jax.vmap(lambda i: jax.random.fold_in(jax.random.PRNGKey(study.seed), i))(
+        jnp.asarray([m["index"] for m in meta])
+    )
+    m = rollout.put_model(robot.load_model())
+    out = {}
+    for vname, opts in variants(variant_names).items():
+        config = rollout.LoopConfig(duration_s=study.duration_s, vision=study.vision,
+                                    options=opts, contact=study.contact)  # fmt: skip
+
+        def one(p, s, pol, k, lim, config=config):
+            return checks.device_row(rollout.rollout(p, s, pol, k, model=m, config=config), lim)
+
+        got = jax.device_get(jax.jit(jax.vmap(one))(p, s, pol, keys, lim))
+        rows = []
+        for i, mt in enumerate(meta):
+            row = {c: v[i].item() for c, v in got.items()}
+            rows.append(dict(mt, setup_failed=False, chunk_crashed=False, **row))
+        out[vname] = rows + [dict(x) for x in skipped]
+    return out
+
+
 def to_json(table: dict[str, dict[str, dict[str, PairedDifference]]]) -> dict:
     """The comparison as JSON-able data (NaN as None), with each verdict."""
 

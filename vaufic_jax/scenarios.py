@@ -201,7 +201,7 @@ def mechanism_metrics(traj: Any, params: ControllerParams) -> dict[str, Any]:
     sigma(S) recomputed from the recorded level (`tanks.valves`; the discrete budget cap can
     only lower it further).
     """
-    tr = {k: np.asarray(v) for k, v in vars(traj).items()}
+    tr = {k: np.asarray(v) for k, v in vars(traj).items() if k != "ledger"}
     t = tr["t_s"]
     rho = tr["rho_align"]
     contact = tr["in_contact"].astype(bool)
