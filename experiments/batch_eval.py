@@ -8,7 +8,14 @@ rates, per-kind table, distributions, machine, times, env-steps/s), DIR/summary.
 per-kind table) and DIR/dist_*.png. --devices K shards each chunk over K devices; on a
 CPU-only machine it makes K virtual CPU devices (XLA_FLAGS, set here before jax is imported).
 --params FILE evaluates tuned gains (the summary.json of tuning/optimize_gains.py, or a
-checkpoint's params.json) instead of Table I. --chunk defaults to as few chunks as fit 64
+checkpoint's params.json) instead of Table I. --indices re-runs chosen rows of an n-environment
+run (environment i depends on (seed, i) alone, so row i is the same row as in the full run,
+up to float rounding across chunk sizes):
+
+    python experiments/batch_eval.py --n 10000 --indices 17,4033 --out results/rerun
+    python experiments/batch_eval.py --n 10000 --indices @step_rows.txt --out results/step
+
+--chunk defaults to as few chunks as fit 64
 environments per CPU device or 16,384 per GPU (the device's rate grows with the batch).
 """
 
@@ -40,6 +47,7 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 
 # isort: split
 import jax
+import numpy as np
 from vaufic_jax.scenes import KINDS
 
 from vaufic_jax import batch, tuning
@@ -47,9 +55,28 @@ from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 
+def parse_indices(spec: str) -> np.ndarray:
+    """Indices from "17,4033,100-199" (ranges inclusive) or "@FILE" (the same, or one per
+    line; "#" starts a comment)."""
+    if spec.startswith("@"):
+        lines = pathlib.Path(spec[1:]).read_text().splitlines()
+        spec = ",".join(line.split("#", 1)[0] for line in lines)
+    out: list[int] = []
+    for part in (p.strip() for p in spec.split(",")):
+        if not part:
+            continue
+        lo, sep, hi = part.partition("-")
+        if not lo.isdigit() or (sep and not hi.isdigit()):
+            raise ValueError(f"bad index or range {part!r} (want 17 or 100-199)")
+        out.extend(range(int(lo), int(hi or lo) + 1))
+    return np.asarray(out, np.int64)
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--n", type=int, required=True, help="number of environments")
+    ap.add_argument("--indices", default=None,
+                    help="run only these environments of the n: 17,4033,100-199 or @FILE")  # fmt: skip
     ap.add_argument("--out", type=pathlib.Path, required=True)
     ap.add_argument("--chunk", type=int, default=None,
                     help="envs per compiled chunk (default: auto, config.auto_chunk)")  # fmt: skip
@@ -90,12 +117,24 @@ def main() -> None:
         config.validate()
     except batch.BatchConfigError as e:
         ap.error(str(e))
+    indices = None
+    if args.indices is not None:
+        try:
+            indices = parse_indices(args.indices)
+        except (OSError, ValueError) as e:
+            ap.error(f"--indices: {e}")
+        if len(np.unique(indices)) != indices.size:
+            ap.error(f"--indices names an environment twice: {args.indices!r}")
+        if indices.size == 0 or indices.max() >= args.n:
+            ap.error(f"--indices must name environments in [0, {args.n}), got {args.indices!r}")
     args.out.mkdir(parents=True, exist_ok=True)
     writer = batch.RowsWriter(args.out / "rows.csv")
     trace = jax.profiler.trace(str(args.profile)) if args.profile else contextlib.nullcontext()
     try:
         with trace:
-            rows, summary = batch.evaluate(config, progress=not args.no_progress, on_rows=writer)
+            rows, summary = batch.evaluate(
+                config, indices=indices, progress=not args.no_progress, on_rows=writer
+            )
     finally:
         writer.close()
     summary["command"] = "python experiments/batch_eval.py " + " ".join(sys.argv[1:])

@@ -331,7 +331,7 @@ def evaluate(
     timing["wall_s"] = time.perf_counter() - t0
     settings = config.to_json()
     if indices is not None:
-        settings["indices"] = "given"
+        settings["indices"] = [int(i) for i in idx]
     return rows, reporting.summarize(rows, settings=settings, timing=timing)
 
 
