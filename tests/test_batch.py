@@ -224,7 +224,7 @@ def _fake_chunk(indices: np.ndarray, size: int):
         start_clearance_m=z, start_tilt_deg=z, key=np.zeros((size, 2), np.uint32),
         q0=np.zeros((size, 7), np.float32), ik_pos_err_m=z, ik_rot_err_rad=z,
         ik_start=z.astype(np.int32), surface_attempts=z.astype(np.int32) + 1,
-        setup_attempt=z.astype(np.int32), start_pad_clearance_m=z + 0.01,
+        setup_attempt=z.astype(np.int32), start_lift_m=z, start_pad_clearance_m=z + 0.01,
         setup_code=z.astype(np.int32),
     )  # fmt: skip
     out = {k: z + 1.0 for k in (*metrics.METRIC_NAMES, *metrics.LEDGER_NAMES)}

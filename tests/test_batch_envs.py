@@ -31,6 +31,7 @@ from vaufic_jax.scenes.surfaces import FIELDS
 from vaufic_jax import experiment, robot, rollout
 from vaufic_jax.batch import environments as E
 from vaufic_jax.batch.config import StartJitter
+from vaufic_jax.contact import smooth
 
 SEED = 0
 IK_FK_TOL_M = 1e-5
@@ -251,6 +252,65 @@ def test_smooth_contact_start_check_uses_the_smooth_pad(model, sampled):
     assert 0.005 < e.start_pad_clearance_m[0] < 0.015 and e.start_pad_clearance_m[1] < 0
 
 
+# Float32 positions of ~0.5-1 m in the base frame through the start target and the pad's
+# lever arms (~10 roundings of eps 6e-8 times 1 m): 1e-6 m bounds the lowest point's error.
+LIFT_TOL_M = 1e-6
+
+
+def _lowest_gap_m(s, p, R):
+    """The vertical gap of the smooth pad face's lowest point at the pose (p, R), m."""
+    pts = p + np.asarray(smooth.pad_points_ee(E.DEFAULT_SMOOTH)) @ R.T
+    return min(float(q[2] - surfaces.height_0(s, jnp.asarray(q))) for q in pts)
+
+
+def test_a_start_whose_pad_reaches_into_a_step_is_lifted_and_others_are_not():
+    """The pad's centre 10 mm over the low side of a 20 mm step: its rim would be inside the
+    upper side, so the start is raised until the face's lowest point is at the drawn 15 mm
+    clearance; a start 30 mm inside the upper side is clear and unchanged, bit for bit."""
+    s = surfaces.stack([surfaces.step(0.02, 0.0, math.pi / 2)] * 2)  # high for y < 0
+    f32 = lambda v: jnp.asarray(v, jnp.float32)  # noqa: E731
+    starts = dict(start_x_m=f32([0.0, 0.0]), start_y_m=f32([0.01, -0.03]),
+                  start_clearance_m=f32([0.015, 0.015]), start_tilt_deg=f32([10.0, 10.0]))  # fmt: skip
+    lifted, lift = jax.device_get(
+        jax.jit(lambda s, st: E.lift_touching_starts(s, st, E.DEFAULT_SMOOTH))(s, starts)
+    )
+    assert lift[0] > 0.015 and lift[1] == 0.0
+    for k in starts:
+        assert lifted[k][1] == starts[k][1]
+    assert lifted["start_clearance_m"][0] == np.float32(0.015) + lift[0]
+    p, R = jax.device_get(E.start_targets(s, *(f32(lifted[k]) for k in starts)))
+    host = [jax.tree.map(lambda a, i=i: np.asarray(a)[i], s) for i in range(2)]
+    assert abs(_lowest_gap_m(host[0], p[0], R[0]) - 0.015) < LIFT_TOL_M
+    assert _lowest_gap_m(host[1], p[1], R[1]) > 0.01
+
+
+# Seed 0's step environments whose drawn start put the pad's rim into the upper side
+# (start_in_contact before starts were lifted; 31 of its 917 step environments in 10,000).
+TOUCHING_STEP_STARTS = [522, 882, 1126, 1587, 1779, 1803, 2096, 2383]
+
+
+@pytest.mark.slow
+def test_touching_step_starts_of_seed_0_are_lifted_and_pass_setup(model, make, envs8):
+    """Environments that failed setup with their pad in the step now pass it, raised by
+    start_lift_m from the same draw; environments 0-7 (not lifted) are bit for bit those of
+    lift_touching=False."""
+    e = jax.device_get(make(jnp.uint32(SEED), jnp.asarray(TOUCHING_STEP_STARTS)))
+    flat = jax.jit(
+        lambda seed, idx: E.make_envs(
+            model, seed, idx, start_jitter=StartJitter(lift_touching=False)
+        )
+    )
+    plain = jax.device_get(flat(jnp.uint32(SEED), jnp.asarray(TOUCHING_STEP_STARTS)))
+    assert (e.kind == KINDS.index("step")).all()
+    assert (plain.setup_code == 4).all() and (e.setup_code == 0).all()
+    assert (e.start_lift_m > 0).all() and (e.start_pad_clearance_m > 0).all()
+    np.testing.assert_array_equal(e.start_clearance_m - e.start_lift_m, plain.start_clearance_m)
+    old8 = jax.device_get(flat(jnp.uint32(SEED), jnp.arange(8)))
+    assert (envs8.start_lift_m == 0).all()
+    for a, b in zip(jax.tree.leaves(envs8), jax.tree.leaves(old8), strict=True):
+        np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.slow
 def test_start_contact_check_agrees_with_mujoco_c(model):
     """Over 48 sampled surfaces started 1-9 mm above them (the tilt brings the pad's rim
@@ -282,8 +342,8 @@ def test_start_contact_check_agrees_with_mujoco_c(model):
 def test_resampling_redraws_only_failed_envs(model):
     """resample_attempts: an env whose first draw fails takes a later one; the others keep
     their first draw. With the jitter at its widest the tilt lowers the pad into some
-    surfaces (clearance 10 mm, tilt 15 deg)."""
-    wide = StartJitter(clearance_m=0.0149, tilt_deg=20.0)
+    surfaces (clearance 10 mm, tilt 15 deg), and such starts are flagged, not lifted."""
+    wide = StartJitter(clearance_m=0.0149, tilt_deg=20.0, lift_touching=False)
     idx = jnp.arange(24)
     plain = jax.device_get(
         jax.jit(lambda i: E.make_envs(model, jnp.uint32(SEED), i, start_jitter=wide))(idx)

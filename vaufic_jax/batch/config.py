@@ -47,17 +47,25 @@ class StartJitter:
     xy_m: pad centre's surface-frame x and y, each +-xy_m (m).
     clearance_m: +-clearance_m around 0.015 m (must stay below it: the start is out of contact).
     tilt_deg: +-tilt_deg around the 10 deg tilt about base x (the start is not aligned).
+    lift_touching: a drawn start whose pad face (the smooth model's points) would be at or
+      below the surface is raised until its lowest point is clearance_m above the surface
+      under it (the clearance is measured under the pad's centre, so a pad over the lower
+      side of an edge can reach into the upper side). False: such a start is flagged
+      (start_in_contact). Starts clear of the surface are unchanged, bit for bit.
     """
 
     xy_m: float = 0.01
     clearance_m: float = 0.005
     tilt_deg: float = 5.0
+    lift_touching: bool = True
 
     def validate(self, base: StartPose | None = None) -> StartJitter:
         base = StartPose() if base is None else base
         vals = (self.xy_m, self.clearance_m, self.tilt_deg)
         if not all(isinstance(v, int | float) and math.isfinite(v) and v >= 0 for v in vals):
             raise BatchConfigError(f"start jitter must be finite and >= 0, got {self}")
+        if not isinstance(self.lift_touching, bool):
+            raise BatchConfigError(f"lift_touching must be a bool, got {self.lift_touching!r}")
         if self.clearance_m >= base.clearance_m:
             raise BatchConfigError(
                 f"clearance jitter {self.clearance_m} m must be below the base clearance "

@@ -11,7 +11,11 @@ pose). Its inputs never depend on its chunk, its position in it, or n.
   did before (same distributions; tests compare them). Everything downstream of the surface
   is the same computation as before: the same surface and start pose give the same row.
 - Start pose: the paper's `experiment.StartPose` with uniform jitter of the pad's xy,
-  clearance and tilt, u = uniform(stream 2, (4,), -1, 1) exactly as before.
+  clearance and tilt, u = uniform(stream 2, (4,), -1, 1) exactly as before. The clearance is
+  measured under the pad's centre; a drawn start whose pad face would reach into the surface
+  (a pad over the lower side of a step, its rim over the upper side) is raised until the
+  face's lowest point is at that clearance (`lift_touching_starts`, `StartJitter.
+  lift_touching`), and `start_clearance_m` is the raised one. Other starts are unchanged.
 - q0: `robot.solve_ik_mjx_batch` (damped least squares on the MJX kinematics, the C solver's
   iteration and restarts), converged when within 1e-4 m and 1e-3 rad (`solve_ik`'s tolerances).
 - Out of contact at the start, as the loop's contact model sees it (`LoopConfig.contact`):
@@ -62,8 +66,9 @@ class EnvBatch:
     (deg) (n,); key (n, 2) uint32 rollout key (torque and depth noise); q0 (n, 7) rad;
     ik_pos_err_m, ik_rot_err_rad (n,) IK residual at q0; ik_start (n,) int32 which IK start
     converged (0: Q_READY); surface_attempts (n,) int32 (1-based); setup_attempt (n,) int32
-    (0: the first draw; r: the r-th redraw); start_pad_clearance_m (n,) m; setup_code (n,)
-    int32 bitmask of SETUP_REASONS (0: ready to run).
+    (0: the first draw; r: the r-th redraw); start_lift_m (n,) m how far the drawn start was
+    raised (`lift_touching_starts`; included in start_clearance_m); start_pad_clearance_m (n,)
+    m; setup_code (n,) int32 bitmask of SETUP_REASONS (0: ready to run).
     """
 
     index: jax.Array
@@ -80,6 +85,7 @@ class EnvBatch:
     ik_start: jax.Array
     surface_attempts: jax.Array
     setup_attempt: jax.Array
+    start_lift_m: jax.Array
     start_pad_clearance_m: jax.Array
     setup_code: jax.Array
 
@@ -129,6 +135,28 @@ def start_targets(
     return jax.vmap(one)(surface, x_m, y_m, clearance_m, tilt_deg)
 
 
+def lift_touching_starts(
+    surface: Surface, starts: dict[str, jax.Array], params: SmoothContactParams
+) -> tuple[dict[str, jax.Array], jax.Array]:
+    """(starts, lift_m (n,)): each start whose pad face (`smooth.pad_points_ee`) at the target
+    pose is at or below the surface, raised by lift_m so that the face's lowest point is
+    start_clearance_m above the surface under it (vertically); lift_m = 0 elsewhere."""
+    p, R = start_targets(
+        surface, starts["start_x_m"], starts["start_y_m"], starts["start_clearance_m"],
+        starts["start_tilt_deg"],
+    )  # fmt: skip
+    face_ee = smooth.pad_points_ee(params).astype(p.dtype)  # (n_points, 3)
+
+    def lowest_gap_m(s, p, R):
+        pts = p + face_ee @ R.T  # (n_points, 3) base frame
+        return jnp.min(pts[:, 2] - jax.vmap(lambda x: surfaces.height_0(s, x))(pts))
+
+    gap = jax.vmap(lowest_gap_m)(surface, p, R)
+    c = starts["start_clearance_m"]
+    lift = jnp.where(gap <= 0.0, c - gap, 0.0)
+    return {**starts, "start_clearance_m": c + lift}, lift
+
+
 def _start_contact_mujoco(m: mjx.Model, surface: Surface, q: jax.Array, _params):
     """(any pad sphere penetrates the height field at q, smallest pad-sphere distance to the
     analytic surface, m: the tangent-plane estimate)."""
@@ -174,6 +202,7 @@ def setup(
     kind: jax.Array,
     surface_ok: jax.Array | None = None,
     surface_attempts: jax.Array | None = None,
+    start_lift_m: jax.Array | None = None,
     contact: str = DEFAULT_CONTACT,
     smooth_contact: SmoothContactParams = DEFAULT_SMOOTH,
 ) -> EnvBatch:
@@ -205,6 +234,7 @@ def setup(
         ik_start=ik.start,
         surface_attempts=(jnp.ones(n, jnp.int32) if surface_attempts is None else surface_attempts),
         setup_attempt=jnp.zeros(n, jnp.int32),
+        start_lift_m=jnp.zeros(n, jnp.float32) if start_lift_m is None else start_lift_m,
         start_pad_clearance_m=clearance,
         setup_code=code,
     )
@@ -236,10 +266,14 @@ def make_envs(
         s, kind, ok, used = sample_surfaces_batched(
             _redraw(k_surf, r), kinds=kinds, max_attempts=max_surface_attempts
         )
+        starts = jittered_starts(_redraw(k_start, r), start_jitter)
+        lift = None
+        if start_jitter.lift_touching:
+            starts, lift = lift_touching_starts(s, starts, smooth_contact)
         envs = setup(
-            m, s, jittered_starts(_redraw(k_start, r), start_jitter), k_roll,
-            index=indices, kind=kind_table[kind], surface_ok=ok, surface_attempts=used,
-            contact=contact, smooth_contact=smooth_contact,
+            m, s, starts, k_roll, index=indices, kind=kind_table[kind], surface_ok=ok,
+            surface_attempts=used, start_lift_m=lift, contact=contact,
+            smooth_contact=smooth_contact,
         )  # fmt: skip
         return envs.replace(setup_attempt=jnp.full_like(envs.setup_attempt, r))
 

@@ -61,6 +61,7 @@ def _env_columns(envs: Any, j: int, cfg: BatchConfig) -> dict[str, Any]:
         "ik_pos_err_m": float(envs.ik_pos_err_m[j]),
         "ik_rot_err_rad": float(envs.ik_rot_err_rad[j]),
         "ik_start": int(envs.ik_start[j]),
+        "start_lift_m": float(envs.start_lift_m[j]),
         "start_pad_clearance_m": float(envs.start_pad_clearance_m[j]),
     }
     for i in range(envs.q0.shape[1]):
@@ -113,7 +114,7 @@ def _blank_env_columns(index: int, cfg: BatchConfig) -> dict[str, Any]:
         index=np.array([index]), kind=np.zeros(1, int), setup_code=np.zeros(1, int),
         start_x_m=z, start_y_m=z, start_clearance_m=z, start_tilt_deg=z,
         key=np.zeros((1, 2), int), surface_attempts=z, setup_attempt=z, ik_pos_err_m=z,
-        ik_rot_err_rad=z, ik_start=z, start_pad_clearance_m=z, q0=np.zeros((1, 7)),
+        ik_rot_err_rad=z, ik_start=z, start_lift_m=z, start_pad_clearance_m=z, q0=np.zeros((1, 7)),
         surface=SimpleNamespace(**{f: z for f in SURFACE_FIELDS}),
     )  # fmt: skip
     row = _env_columns(dummy, 0, cfg)
