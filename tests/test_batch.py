@@ -489,3 +489,20 @@ def test_sharding_over_2_devices_matches_one_device(cli_run, run4):
             else:
                 parsed[k] = g[k]
         assert _diff(parsed, want, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL, peak_rtol=PEAK_RTOL) == {}
+
+
+@pytest.mark.slow
+def test_the_step_env_pressed_into_its_wall_stays_finite():
+    """Seed 0's environment 2071 (a 28 mm step, 2.3 mm wide): its pad, blocked by the step's
+    wall from the low side, sinks 3-8 mm into it, where the uncapped Hunt-Crossley damping
+    (~1500 N s/m) exceeded what the loop's explicit 1 ms step can damp: the joint speeds
+    passed the 20 rad/s guard at step 7571-7573 (the one step row of 917 that failed so on
+    CPU, in chunks of 62 and of 2). With the damping capped (docs/contact.md, "Deep
+    penetration") its first 7.8 s run without failure."""
+    cfg = BatchConfig(
+        n=10_000, seed=0, vision="oracle", duration_s=7.8, chunk_size=1, contact="smooth"
+    )
+    rows, _ = evaluate(cfg, indices=np.asarray([2071]), progress=False)
+    (r,) = rows
+    assert r["kind"] == "step" and not r["setup_failed"]
+    assert r["ok_no_failure"] and r["fail_step"] == 7800

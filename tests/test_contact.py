@@ -342,3 +342,73 @@ def test_gradients_are_finite_on_every_surface_kind():
     assert np.all(np.isfinite(np.asarray(value)))
     assert np.all(np.isfinite(np.asarray(grad))), np.asarray(grad)
     assert np.all(np.abs(np.asarray(grad)).max(axis=1) > 0)  # the gains do act
+
+
+def test_damping_cap_is_smooth_bounded_and_inactive_at_the_static_load():
+    """s(b) b rises monotonically to 1 (the capped damping over c_max), s ~ 1 where the
+    damping is well below the cap, s b ~ 1 above it; gradients finite at 0 and far above."""
+    with jax.enable_x64(True):
+        b = jnp.logspace(-3, 3, 601)
+        sb = np.asarray(smooth.damping_cap(b) * b)
+        grad = jax.vmap(jax.grad(smooth.damping_cap))(jnp.asarray([0.0, 1.0, 1e6]))
+    eps = np.finfo(np.float64).eps  # s(b) b rounds to 1 +- eps far above the cap
+    assert np.all(np.diff(sb) > -4 * eps) and np.all(np.diff(sb[b < 2]) > 0)
+    assert sb.max() <= 1.0 + 4 * eps
+    assert np.all(np.abs(sb[b <= 0.42] / np.asarray(b[b <= 0.42]) - 1) < 1e-3)
+    assert np.all(sb[b >= 2.0] > 0.999)
+    assert np.all(np.isfinite(np.asarray(grad)))
+    # At the static 15 N load each point's damping is k_i d beta = 43 N s/m of c_max / N.
+    d = 15.0 / P.stiffness_n_m
+    b_static = P.stiffness_n_m * d * P.hc_damping_s_m / P.max_damping_n_s_m
+    assert 1 - float(smooth.damping_cap(b_static)) < 1e-4
+
+
+# The smallest Cartesian mass of the arm at the pad (docs/contact.md: the start pose), kg.
+M_MIN_KG = 0.74
+
+
+def test_a_deep_press_settles_under_the_loops_explicit_euler():
+    """A 0.74 kg pad pushed 6 mm deep (144 N) into a flat surface, integrated as the loop
+    does (semi-implicit Euler, dt = 1 ms, the contact force explicit). Uncapped, the
+    Hunt-Crossley damping k d beta = 2880 N s/m gives c dt / m = 3.9 > 2: each step
+    overshoots, the normal force flips between 0 and hundreds of N, and the pad never
+    settles. With the cap it settles at the static balance (float64)."""
+    dt, push = 1e-3, 144.0
+    s = _flat(0.02)
+    with jax.enable_x64(True):
+        s64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), s)
+        R = jnp.asarray(R_DOWN)
+
+        def step(c, _):
+            z, vz = c
+            w = smooth.contact_wrench(
+                P, s64, jnp.stack([0.55, 0.0, z]), R, jnp.zeros(6).at[2].set(vz)
+            )
+            vz = vz + dt * (w[2] - push) / M_MIN_KG
+            return (z + dt * vz, vz), w[2]
+
+        z0 = jnp.asarray(0.02 - 0.0059)
+        (_, vz), f_z = jax.lax.scan(step, (z0, jnp.asarray(0.0)), None, length=300)
+    f_z = np.asarray(f_z)
+    assert np.all(np.isfinite(f_z)) and abs(float(vz)) < 1e-4
+    np.testing.assert_allclose(f_z[-50:], push, rtol=1e-4)
+    assert f_z.max() < 1.05 * push  # no overshoot: the damping is at most m / dt
+
+
+def test_jax_and_numpy_models_agree_deep_in_a_steps_wall():
+    """The law where the damping cap acts and |grad delta| > 1: pad points 2-8 mm inside a
+    3 cm step's face, moving into it (float64)."""
+    s = surfaces.step(0.03, 0.0, np.pi / 2, 0.0025)  # high side y < 0
+    S = numpy_controller.as_float64_dict(s)
+    rng = np.random.default_rng(1)
+    for _ in range(8):
+        xy = np.array([0.55 + rng.uniform(-0.05, 0.05), rng.uniform(-0.004, 0.004)])
+        h, _, _ = numpy_contact.surface_height_derivatives(S, xy[:1] - 0.55, xy[1:])
+        p = np.array([*xy, h[0] - rng.uniform(2e-3, 8e-3)])
+        into = np.array([0.0, -0.1, 0.0])  # towards the high side, m/s
+        v = np.concatenate([rng.normal(0, 0.1, 3) + into, rng.normal(0, 0.5, 3)])
+        w_np = numpy_contact.contact_wrench_on_robot_0(C_NP, S, p, R_DOWN, v)
+        w_jx = _wrench(P, s, p, R_DOWN, v)
+        np.testing.assert_allclose(
+            w_jx, w_np, rtol=LAW_RTOL, atol=LAW_RTOL * (1 + np.abs(w_np).max())
+        )

@@ -19,7 +19,10 @@ p_i with velocity v_i:
                                                       below p, exact for a plane
     d_i         = w softplus(delta_i / w)             C-infinity activation of width w
     rate_i      = grad delta_i . v_i                  d delta_i / dt (m/s)
-    F_n,i       = k_i d_i softplus_e(1 + beta rate_i) (-grad delta_i)
+    c_i         = k_i d_i beta |grad delta_i|^2       the point's damping (N s/m)
+    beta_i      = beta s(c_i / c_max,i)               s(b) = (1 + b^8)^(-1/8): c_i capped,
+                                                      smoothly, at c_max,i = c_max / N
+    F_n,i       = k_i d_i softplus_e(1 + beta_i rate_i) (-grad delta_i)
                                                       Hunt-Crossley: damping grows with the
                                                       penetration, and it never pulls
                                                       (softplus_e: max(., 0) smoothed, e = 0.01)
@@ -30,7 +33,8 @@ p_i with velocity v_i:
 -grad delta is the surface normal n up to O(delta x curvature) (below 1 % here). Taking the
 force along -grad delta rather than n makes the elastic part exactly conservative: it is
 -grad of the potential U = sum_i k_i int d(delta) d delta, so over any closed motion the
-contact only dissipates (damping -k d beta rate^2 <= 0, friction -mu |F_n| |v_t|^2 / ... <= 0).
+contact only dissipates (damping -k d beta_i rate^2 <= 0, friction -mu |F_n| |v_t|^2 / ... <=
+0); the damping's cap only scales beta_i >= 0, so it keeps both properties.
 
 w_0 is the wrench ON the robot at the ee point (base frame); the loop's ground truth is -w_0
 (by the robot on the surface), and the robot's momentum observer senses it through the
@@ -45,6 +49,14 @@ Choices (the numbers are the defaults of `SmoothContactParams`, measured in docs
   static compression moves by under 1 %.
 - beta = 20 s/m: at the 15 N static load the damping is k d beta = 300 N s/m, about the
   critical damping 2 sqrt(k m) of the pad against the arm's 1-9 kg Cartesian inertia.
+- c_max = 740 N s/m: the loop integrates the contact force explicitly (semi-implicit Euler,
+  dt = 1 ms), which damps a velocity-proportional force c v stably only while c dt / m < 2;
+  with the smallest Cartesian mass m_min = 0.74 kg (the start pose) c_max = m_min / dt keeps
+  a factor 2 of margin. Uncapped, k d beta grows with the penetration: a pad pushed 5-7 mm
+  into a step's wall (4 points) reached ~1500 N s/m, and the normal force flipped between
+  30 and 300 N on alternate steps until the joint speeds blew up (docs/contact.md, "Deep
+  penetration"). At the static load each point's c_i = 43 N s/m of c_max,i = 106: the cap
+  changes it by 1e-4 relative; at twice the load (an impact) by 2 %.
 - mu = 0.5, as the MuJoCo pairs (the paper's high-friction part).
 - v_s = 10 mm/s: below v_s the friction is viscous with slope mu F_n / v_s. Semi-implicit
   Euler keeps the slip from flipping sign each step only while that slope times dt stays
@@ -87,6 +99,8 @@ class SmoothContactParams:
     n_points: points of the pad face (centre + ring of n_points - 1), >= 4.
     pad_radius_m: radius of the ring, m.
     joint_stop_*: the joint stops beyond each joint's range (N m/rad, rad, N m s/rad).
+    max_damping_n_s_m: c_max, the soft cap on the pad's total normal damping, N s/m (each
+      point's is capped at c_max / n_points).
     """
 
     stiffness_n_m: float = 24_000.0
@@ -99,6 +113,7 @@ class SmoothContactParams:
     joint_stop_stiffness_nm_rad: float = 500.0
     joint_stop_width_rad: float = 0.01
     joint_stop_damping_nms_rad: float = 5.0
+    max_damping_n_s_m: float = 740.0
 
     def validate(self) -> SmoothContactParams:
         positive = {
@@ -108,6 +123,7 @@ class SmoothContactParams:
             "pad_radius_m": self.pad_radius_m,
             "joint_stop_stiffness_nm_rad": self.joint_stop_stiffness_nm_rad,
             "joint_stop_width_rad": self.joint_stop_width_rad,
+            "max_damping_n_s_m": self.max_damping_n_s_m,
         }
         for name, v in positive.items():
             if not (math.isfinite(v) and v > 0):
@@ -144,6 +160,14 @@ def pad_points_ee(params: SmoothContactParams) -> jax.Array:
 
 def _softplus(x: jax.Array, width: float) -> jax.Array:
     return width * jax.nn.softplus(x / width)
+
+
+def damping_cap(b: jax.Array) -> jax.Array:
+    """s(b) = (1 + b^8)^(-1/8) for b >= 0: ~1 below b = 1/2 (1e-3 at b = 0.42), ~1 / b above 2,
+    so s(b) b, the capped damping over c_max, rises to 1 smoothly. Both branches are finite
+    for every b (no NaN gradient)."""
+    lo, hi = jnp.minimum(b, 1.0), jnp.maximum(b, 1.0)
+    return jnp.where(b <= 1.0, (1.0 + lo**8) ** -0.125, (1.0 + hi**-8) ** -0.125 / hi)
 
 
 def _penetration(surface: surfaces.Surface, p_0: jax.Array) -> jax.Array:
@@ -185,8 +209,11 @@ def point_forces(
     d = _softplus(delta, params.activation_width_m)
     rate = jnp.sum(grad * v_0, axis=-1)  # (n,) d delta / dt
     k_i = params.stiffness_n_m / params.n_points
-    f_n = k_i * d * _softplus(1.0 + params.hc_damping_s_m * rate, _NEVER_PULL_WIDTH)
-    grad_norm = jnp.sqrt(jnp.sum(grad * grad, axis=-1))  # ~1 (> n_z > 0): safe
+    grad_sq = jnp.sum(grad * grad, axis=-1)  # (n,) > n_z^2 > 0
+    c_i = k_i * d * params.hc_damping_s_m * grad_sq  # (n,) N s/m along grad delta
+    beta_i = params.hc_damping_s_m * damping_cap(c_i * params.n_points / params.max_damping_n_s_m)
+    f_n = k_i * d * _softplus(1.0 + beta_i * rate, _NEVER_PULL_WIDTH)
+    grad_norm = jnp.sqrt(grad_sq)  # ~1 (> n_z > 0): safe
     n_0 = -grad / grad_norm[:, None]
     f_n = f_n * grad_norm
     v_t = v_0 - jnp.sum(n_0 * v_0, axis=-1, keepdims=True) * n_0

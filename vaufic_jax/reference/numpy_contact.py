@@ -126,12 +126,17 @@ def contact_wrench_on_robot_0(
     k_i = float(C["stiffness_n_m"]) / int(C["n_points"])
     w, beta = float(C["activation_width_m"]), float(C["hc_damping_s_m"])
     mu, v_s = float(C["friction_mu"]), float(C["slip_reg_m_s"])
+    c_max_i = float(C["max_damping_n_s_m"]) / int(C["n_points"])
     r = pad_points_ee(C) @ R_0_ee.T  # (n, 3) lever arms, base frame
     p = p_0_ee + r
     v = v_0_ee[:3] + np.cross(v_0_ee[3:], r)
     delta, grad = penetration_and_gradient(S, p)
     rate = (grad * v).sum(1)
-    F_n = (k_i * _softplus(delta, w) * _softplus(1.0 + beta * rate, NEVER_PULL_WIDTH))[
+    # Damping along grad delta, k_i d beta |grad|^2, softly capped at c_max_i:
+    # beta_i = beta (1 + (c / c_max_i)^8)^(-1/8).
+    c = k_i * _softplus(delta, w) * beta * (grad * grad).sum(1)
+    beta_i = beta * (1.0 + (c / c_max_i) ** 8) ** -0.125
+    F_n = (k_i * _softplus(delta, w) * _softplus(1.0 + beta_i * rate, NEVER_PULL_WIDTH))[
         :, None
     ] * -grad
     f_n = np.linalg.norm(F_n, axis=1)
