@@ -115,7 +115,11 @@ def test_never_pulls_and_damps_compression():
     rest = _on_flat(0.6e-3)[2]
     pressing = _on_flat(0.6e-3, v=np.array([0, 0, -0.02, 0, 0, 0.0]))[2]
     leaving = _on_flat(0.6e-3, v=np.array([0, 0, 1.0, 0, 0, 0.0]))[2]
-    np.testing.assert_allclose(pressing, rest * (1 + P.hc_damping_s_m * 0.02), rtol=1e-6)
+    # beta scaled by the damping cap at this penetration (d = rest / k on every point): 6e-5.
+    b = rest * P.hc_damping_s_m / P.max_damping_n_s_m
+    with jax.enable_x64(True):
+        beta = P.hc_damping_s_m * float(smooth.damping_cap(jnp.asarray(b)))
+    np.testing.assert_allclose(pressing, rest * (1 + beta * 0.02), rtol=1e-6)
     assert 0.0 <= leaving < 1e-6 * rest
 
 

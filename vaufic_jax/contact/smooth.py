@@ -56,7 +56,8 @@ Choices (the numbers are the defaults of `SmoothContactParams`, measured in docs
   into a step's wall (4 points) reached ~1500 N s/m, and the normal force flipped between
   30 and 300 N on alternate steps until the joint speeds blew up (docs/contact.md, "Deep
   penetration"). At the static load each point's c_i = 43 N s/m of c_max,i = 106: the cap
-  changes it by 1e-4 relative; at twice the load (an impact) by 2 %.
+  changes it by 1e-4 relative; it acts in the first touch's impact (impact peaks ~16 %
+  lower, measured in docs/contact.md).
 - mu = 0.5, as the MuJoCo pairs (the paper's high-friction part).
 - v_s = 10 mm/s: below v_s the friction is viscous with slope mu F_n / v_s. Semi-implicit
   Euler keeps the slip from flipping sign each step only while that slope times dt stays
