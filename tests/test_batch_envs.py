@@ -304,7 +304,11 @@ def test_touching_step_starts_of_seed_0_are_lifted_and_pass_setup(model, make, e
     assert (e.kind == KINDS.index("step")).all()
     assert (plain.setup_code == 4).all() and (e.setup_code == 0).all()
     assert (e.start_lift_m > 0).all() and (e.start_pad_clearance_m > 0).all()
-    np.testing.assert_array_equal(e.start_clearance_m - e.start_lift_m, plain.start_clearance_m)
+    # (c + lift) - lift rounds twice in float32: within eps32 times the raised clearance.
+    tol_m = np.finfo(np.float32).eps * float(e.start_clearance_m.max())
+    np.testing.assert_allclose(
+        e.start_clearance_m - e.start_lift_m, plain.start_clearance_m, rtol=0, atol=tol_m
+    )
     old8 = jax.device_get(flat(jnp.uint32(SEED), jnp.arange(8)))
     assert (envs8.start_lift_m == 0).all()
     for a, b in zip(jax.tree.leaves(envs8), jax.tree.leaves(old8), strict=True):
