@@ -229,7 +229,7 @@ def _fake_chunk(indices: np.ndarray, size: int):
         start_clearance_m=z, start_tilt_deg=z, key=np.zeros((size, 2), np.uint32),
         q0=np.zeros((size, 7), np.float32), ik_pos_err_m=z, ik_rot_err_rad=z,
         ik_start=z.astype(np.int32), surface_attempts=z.astype(np.int32) + 1,
-        setup_attempt=z.astype(np.int32), start_pad_clearance_m=z + 0.01,
+        setup_attempt=z.astype(np.int32), start_lift_m=z, start_pad_clearance_m=z + 0.01,
         setup_code=z.astype(np.int32),
     )  # fmt: skip
     out = {k: z + 1.0 for k in (*metrics.METRIC_NAMES, *passivity.LEDGER_NAMES)}
@@ -494,3 +494,20 @@ def test_sharding_over_2_devices_matches_one_device(cli_run, run4):
             else:
                 parsed[k] = g[k]
         assert _diff(parsed, want, CROSS_WIDTH_RTOL, CROSS_WIDTH_ATOL, peak_rtol=PEAK_RTOL) == {}
+
+
+@pytest.mark.slow
+def test_the_step_env_pressed_into_its_wall_stays_finite():
+    """Seed 0's environment 2071 (a 28 mm step, 2.3 mm wide): its pad, blocked by the step's
+    wall from the low side, sinks 3-8 mm into it, where the uncapped Hunt-Crossley damping
+    (~1500 N s/m) exceeded what the loop's explicit 1 ms step can damp: the joint speeds
+    passed the 20 rad/s guard at step 7571-7573 (the one step row of 917 that failed so on
+    CPU, in chunks of 62 and of 2). With the damping capped (docs/contact.md, "Deep
+    penetration") its first 7.8 s run without failure."""
+    cfg = BatchConfig(
+        n=10_000, seed=0, vision="oracle", duration_s=7.8, chunk_size=1, contact="smooth"
+    )
+    rows, _ = evaluate(cfg, indices=np.asarray([2071]), progress=False)
+    (r,) = rows
+    assert r["kind"] == "step" and not r["setup_failed"]
+    assert r["ok_no_failure"] and r["fail_step"] == 7800
