@@ -465,6 +465,17 @@ def test_flatten_theta_round_trip():
         np.testing.assert_allclose(back[n], theta[n], rtol=1e-7)
 
 
+def test_flatten_theta_order_does_not_depend_on_the_dicts_order():
+    """A gradient comes out of jit with its keys sorted; theta is built in DEFAULT_NAMES'
+    order. Both must flatten alike, or a gradient is compared with a permuted slope."""
+    theta = tuning.from_params(controller.make_params(), tuning.DEFAULT_NAMES)
+    through_jit = jax.jit(lambda t: t)(theta)
+    assert list(through_jit) != list(theta)  # the premise: jit reorders the keys
+    np.testing.assert_array_equal(
+        tuning.flatten_theta(theta)[0], tuning.flatten_theta(through_jit)[0]
+    )
+
+
 # ------------------------------------------------------------------------------------------
 # Gradients of the full loss through the whole loop (slow: each gradient graph compiles
 # for ~2-4 min on 2 cores)

@@ -106,8 +106,12 @@ def load_params(path: str | pathlib.Path) -> ControllerParams:
 
 
 def flatten_theta(theta: Theta) -> tuple[np.ndarray, Callable[[np.ndarray], Theta]]:
-    """(flat float64 vector, unflatten) of theta (name order kept)."""
-    names = list(theta)
+    """(flat float64 vector, unflatten) of theta, its names in sorted order: JAX's own order
+    for a dict, so a theta built in any order (`from_params`: DEFAULT_NAMES' order) and a
+    gradient or a theta that went through jit or `jax.tree.map` (keys sorted) flatten alike.
+    (Kept in insertion order, the two did not line up: the committed gradient-quality
+    cosines before docs/gradients.md compared a gradient with a permuted slope.)"""
+    names = sorted(theta)
     shapes = [np.shape(theta[n]) for n in names]
     sizes = [int(np.prod(s)) for s in shapes]
     flat = np.concatenate([np.asarray(theta[n], float).ravel() for n in names])
