@@ -3,7 +3,7 @@ through the loop) at equal rollouts, and the cost of one gradient of the full ex
 
     python tuning/benchmark_tuner.py --out DIR                 # DIR/tuner_vs_cmaes.{png,json}
     python tuning/benchmark_tuner.py --out DIR --measure-cost  # DIR/cost.json as well
-    python tuning/benchmark_tuner.py --out DIR --cost-only --gradient-quality 0,3
+    python tuning/benchmark_tuner.py --out DIR --cost-only --gradient-quality first_order
 
 Counting: one rollout = one environment simulated over the training horizon. A CMA-ES
 generation costs population x n_train rollouts. A gradient step (forward + backward of
@@ -15,13 +15,21 @@ times (the first-order gradient is deterministic: adam runs once). The report gi
 rollouts each needs to reach CMA-ES's final loss (mean over its seeds), and wall-clock
 curves (CMA-ES's vmapped population is cheaper per rollout than the lax.map forward).
 
---gradient-quality NAME,NAME,..: at Table I on the training batch, the cosine between each
-gradient estimator's batch gradient (per aggregate; `truncated` cuts the backward pass every
---truncate s, default 3; the sampled estimators use --samples K and --sigma) and the slope
-the loss shows over a large step, central differences of +-h (--fd-step, 0.1 in log space,
-~10 %) per parameter: what an optimiser would want to follow through chaotic contact, where
-the local gradient and the finite-scale slope differ; and each estimator's time against the
-forward loss. DIR/gradient_quality.json.
+--gradient-quality NAME,NAME,..: at Table I on the training batch, each gradient
+estimator's gradients (`truncated` cuts the backward pass every --truncate s, default 3; the
+sampled estimators use --samples K and --sigma) against the loss's central differences of
++-h per parameter in log space, for every h of --fd-step (e.g. 0.1,0.01: one compile, 20
+forward rollouts of the batch per h): each curvature's gradient against its own slope
+(env_cos; env_cos_batch_slope against the batch's, as the first measurements reported), and
+each aggregate's batch gradient against the batch slope (cos; "mean" is the gradient of the
+batch loss, "direction" a vote that even an exact gradient does not align with it). A large
+h measures the loss's change at that scale (a secant), a small one its local slope, until
+float rounding dominates: --noise-samples K evaluates the loss at K offsets of ~1e-6 and
+reports the rms residual from the first-order gradient's linear prediction (env_noise_rms),
+the noise a difference of step h carries as ~noise / h. --per-term adds the forward-mode
+Jacobian of every loss term and the terms' slopes (which term a disagreement comes from).
+JAX_ENABLE_X64=1 runs it all in float64. Each estimator's time against the forward loss.
+DIR/gradient_quality.json, with the command. docs/gradients.md has the measurements.
 
 --measure-cost: time and RSS high-water of one value_and_grad of the full 20 s experiment
 on --cost-n (8) curvatures vs the forward loss of the same batch, each in a subprocess
@@ -42,6 +50,7 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 
 # isort: split
 import jax
+import jax.numpy as jnp
 import numpy as np
 
 from vaufic_jax import controller, plots, report, tuning
@@ -211,30 +220,84 @@ def tuner_vs_cmaes(a: argparse.Namespace) -> dict:
 
 
 def _cos(a: np.ndarray, b: np.ndarray) -> float:
-    return float(a @ b / (np.linalg.norm(a) * np.linalg.norm(b)))
+    na, nb = np.linalg.norm(a), np.linalg.norm(b)
+    return float(a @ b / (na * nb)) if na > 0 and nb > 0 else float("nan")
+
+
+def _term_jacobian(loss, theta0, scenes, keys) -> np.ndarray:
+    """(n_env, n_terms, d) forward-mode Jacobian of every loss term (LossConfig.TERMS) per
+    environment (d tangents, one environment at a time): which term the gradient comes from."""
+
+    def terms(th, scene, key):
+        by_name = loss(th, scene, key)[1][0]  # one rollout
+        return jnp.stack([by_name[t] for t in tuning.LossConfig.TERMS])
+
+    jac = jax.jit(lambda th, s, k: jax.lax.map(lambda sk: jax.jacfwd(terms)(th, *sk), (s, k)))
+    J = jax.block_until_ready(jac(theta0, scenes, keys))
+    n = keys.shape[0]
+    blocks = [
+        np.asarray(J[k], float).reshape(n, len(tuning.LossConfig.TERMS), -1) for k in sorted(theta0)
+    ]  # fmt: skip  (flatten_theta's order)
+    return np.concatenate(blocks, axis=2)
+
+
+def _flat_names(theta) -> list[str]:
+    """Labels of `flatten_theta`'s entries, e.g. "K_max_ee[2]"."""
+    out = []
+    for n in sorted(theta):
+        k = int(np.size(theta[n]))
+        out += [n] if np.ndim(theta[n]) == 0 else [f"{n}[{i}]" for i in range(k)]
+    return out
 
 
 def gradient_quality(a: argparse.Namespace) -> dict:
-    """Each estimator's batch gradient at Table I against the loss's finite-scale slope."""
+    """Each estimator's gradients at Table I against the loss's central-difference slopes,
+    per environment (its own slope) and for the batch, at every --fd-step."""
     cfg = tuning.TunerConfig(
         n_train=a.n_train, duration_s=a.duration, vision=a.vision, contact=a.contact
     ).validate()
     scenes, keys, kinds, base, loss = _setup(a.n_train, a.duration, cfg)
-    theta0 = tuning.from_params(base, cfg.names)
-    flat0, unflatten = tuning.flatten_theta(theta0)
+    if jax.config.jax_enable_x64:  # the surfaces' parameters are float32 (_dtypes.py)
+        scenes = jax.tree.map(lambda v: v.astype(float) if v.dtype.kind == "f" else v, scenes)
+    fdt = jnp.zeros(()).dtype  # float32, or float64 under JAX_ENABLE_X64=1
+    theta0 = {k: v.astype(fdt) for k, v in tuning.from_params(base, cfg.names).items()}
+    flat0, unflatten32 = tuning.flatten_theta(theta0)
+    unflatten = lambda x: jax.tree.map(lambda v: v.astype(fdt), unflatten32(x))  # noqa: E731
     value = tuning.make_value(loss).lower(theta0, scenes, keys).compile()
     t_fwd = min(_timed(value, theta0, scenes, keys)[1] for _ in range(2))
-    f = lambda x: float(value(unflatten(x), scenes, keys)[0])  # noqa: E731
-    h, fd = a.fd_step, []
-    for i in range(flat0.size):
-        e = np.zeros_like(flat0)
-        e[i] = h
-        fd.append((f(flat0 + e) - f(flat0 - e)) / (2 * h))
-        print(f"slope {i}: {fd[-1]:.4g}", flush=True)
-    fd = np.asarray(fd)
-    out = {"config": cfg.to_json(), "kinds": list(kinds), "machine": report.machine(),
-           "load_average_before": list(os.getloadavg()), "fd_step_log": h,
-           "slope": fd.tolist(), "forward_s": t_fwd, "estimators": {}}  # fmt: skip
+    terms = tuning.LossConfig.TERMS
+
+    def f(x):  # (batch loss, env losses (n,), env terms (n, n_terms))
+        mean, info = value(unflatten(x), scenes, keys)
+        T = np.stack([np.asarray(info["terms"][t], float) for t in terms], axis=1)
+        return float(mean), np.asarray(info["loss"], float), T
+
+    _, env0, T0 = f(flat0)
+    steps = [float(h) for h in a.fd_step.split(",")]
+    fd = {}
+    for h in steps:  # central differences: batch, per environment, per term
+        S, SE, ST = [], [], []
+        for i in range(flat0.size):
+            e = np.zeros_like(flat0)
+            e[i] = h
+            (bp, ep, tp), (bm, em, tm) = f(flat0 + e), f(flat0 - e)
+            S.append((bp - bm) / (2 * h))
+            SE.append((ep - em) / (2 * h))
+            ST.append((tp - tm) / (2 * h))
+        fd[h] = (np.asarray(S), np.stack(SE, axis=1), np.stack(ST, axis=2))
+        print(f"slope h={h:g}: {np.round(fd[h][0], 4).tolist()}", flush=True)
+    rng = np.random.default_rng(a.seed)  # rounding noise: loss at theta0 + ~1e-6 offsets
+    noise_d = 1e-6 * rng.standard_normal((a.noise_samples, flat0.size))
+    noise_env = np.stack([f(flat0 + d)[1] for d in noise_d]) if a.noise_samples else None
+    out = {"command": "python tuning/benchmark_tuner.py " + " ".join(sys.argv[1:]),
+           "config": cfg.to_json(), "kinds": list(kinds), "machine": report.machine(),
+           "x64": bool(jax.config.jax_enable_x64),
+           "load_average_before": list(os.getloadavg()), "fd_steps_log": steps,
+           "flat_names": _flat_names(theta0), "terms": list(terms), "env_loss": env0.tolist(),
+           "env_terms": T0.tolist(), "forward_s": t_fwd,
+           "slope": {f"{h:g}": fd[h][0].tolist() for h in steps},
+           "env_slope": {f"{h:g}": fd[h][1].tolist() for h in steps},
+           "estimators": {}}  # fmt: skip
     key = jax.random.PRNGKey(a.seed)
     for name in a.gradient_quality.split(","):
         est = tuning.EstimatorConfig(name=name, samples=a.samples, sigma=a.sigma).validate()
@@ -247,20 +310,38 @@ def gradient_quality(a: argparse.Namespace) -> dict:
         (vals, _, g, norms, ok, info), run_s = _timed(per_env, theta0, scenes, keys, key)
         G = np.stack([tuning.flatten_theta(jax.tree.map(lambda x: x[i], g))[0]  # noqa: B023
                       for i in range(len(kinds))])  # fmt: skip
-        cos = {}
-        for agg in tuning.AGGREGATES:
-            batch_g, _ = tuning.combine(g, norms, ok, agg, cfg.clip_factor)
-            cos[agg] = _cos(tuning.flatten_theta(batch_g)[0], fd)
-        direction = tuning.flatten_theta(tuning.combine(g, norms, ok, "direction")[0])[0]
         res = {"window_s": c.backprop_window_s, "samples": est.samples, "sigma": est.sigma,
                "compile_s": compile_s, "run_s": run_s, "over_forward_time": run_s / t_fwd,
                "env_loss": np.asarray(vals).tolist(), "env_ok": np.asarray(ok).tolist(),
-               "env_grad_norm": np.asarray(norms).tolist(),
-               "env_cos": [_cos(gi, fd) for gi in G], "cos": cos,
-               "sign_agreement_direction": float(np.mean(np.sign(direction) == np.sign(fd))),
+               "env_grad_norm": np.asarray(norms).tolist(), "env_grad": G.tolist(),
+               "env_cos": {}, "env_cos_batch_slope": {}, "cos": {}, "sign_agreement": {},
                "info": {k: np.asarray(v).tolist() for k, v in info.items()}}  # fmt: skip
+        batch = {agg: tuning.flatten_theta(tuning.combine(g, norms, ok, agg, cfg.clip_factor)[0])[0]
+                 for agg in tuning.AGGREGATES}  # fmt: skip
+        for h in steps:
+            S, SE, _ = fd[h]
+            k = f"{h:g}"
+            res["env_cos"][k] = [_cos(gi, si) for gi, si in zip(G, SE, strict=True)]
+            res["env_cos_batch_slope"][k] = [_cos(gi, S) for gi in G]
+            res["cos"][k] = {agg: _cos(bg, S) for agg, bg in batch.items()}
+            res["sign_agreement"][k] = {agg: float(np.mean(np.sign(bg) == np.sign(S)))
+                                        for agg, bg in batch.items()}  # fmt: skip
+        if noise_env is not None and name == "first_order":  # residual of the linear model
+            resid = noise_env - env0[None] - noise_d @ G.T
+            res["env_noise_rms"] = np.sqrt(np.mean(resid**2, axis=0)).tolist()
         out["estimators"][name] = res
-        print(f"{name}: " + json.dumps(res), flush=True)
+        print(f"{name}: " + json.dumps({k: res[k] for k in ("env_grad_norm", "env_cos", "cos")}),
+              flush=True)  # fmt: skip
+    if a.per_term:
+        t0 = time.perf_counter()
+        J = _term_jacobian(loss, theta0, scenes, keys)
+        w = np.array([getattr(cfg.loss, t) for t in terms])
+        out["per_term"] = {
+            "time_s": time.perf_counter() - t0, "weights": w.tolist(), "jacobian": J.tolist(),
+            "slope": {f"{h:g}": fd[h][2].tolist() for h in steps},
+            "env_term_cos": {f"{h:g}": [[_cos(J[e, t], fd[h][2][e, t]) for t in range(len(terms))]
+                                        for e in range(len(kinds))] for h in steps},
+        }  # fmt: skip
     out["load_average_after"] = list(os.getloadavg())
     return out
 
@@ -300,7 +381,12 @@ def main() -> None:
     ap.add_argument("--samples", type=int, default=4, help="K of the sampled estimators")
     ap.add_argument("--sigma", type=float, default=0.05, help="their log-space std")
     ap.add_argument("--seed", type=int, default=0, help="the sampled estimators' noise")
-    ap.add_argument("--fd-step", type=float, default=0.1, help="log-space step of the slope")
+    ap.add_argument("--fd-step", default="0.1",
+                    help="log-space steps of the central differences, e.g. 0.1,0.01")  # fmt: skip
+    ap.add_argument("--noise-samples", type=int, default=0,
+                    help="loss evaluations at ~1e-6 offsets: float rounding noise of the loss")  # fmt: skip
+    ap.add_argument("--per-term", action="store_true",
+                    help="forward-mode Jacobian of every loss term and per-term slopes")  # fmt: skip
     ap.add_argument("--child", choices=["forward", "grad"], help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
