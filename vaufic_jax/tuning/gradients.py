@@ -23,29 +23,33 @@ sample):
 
 - Full horizon by default rather than truncated backpropagation (`TunerConfig.truncate_s`),
   because the gains act through slow state: cutting the whole carry every 0.5 s zeroes
-  d/dC_m and d/dalpha (they act through rho_align), and 3 s windows do not align the
-  gradient better with the loss's slope (below). Measured cost (`benchmark_tuner.py
+  d/dC_m and d/dalpha (they act through rho_align); that 3 s windows did not align the
+  gradient better with the loss's slope was measured with permuted vectors
+  (docs/gradients.md) and is open. Measured cost (`benchmark_tuner.py
   --cost-only --measure-cost`, 2-core CPU, 2026-12-13): one value_and_grad of the full
   20 s on 8 curvatures 289 s vs 42 s forward (6.9x), 1.42 GB RSS high-water (compile
   included).
 - Batch: each environment's gradient is taken separately inside `lax.map` (a scan over the
   environments) and averaged, so memory is one environment's tape and not the batch's.
-- Chaotic gradients: through seconds of sliding contact the per-environment gradient
-  norms span 1-300 on most curvatures and 1e4-4e11 on some (often a saddle): the contact
-  dynamics are chaotic, and the local gradient is dominated by components (the z and
-  rotational stiffness) along which the loss hardly changes over a 10 % step. So the batch
-  gradient is the mean of the environments' unit gradients (`aggregate="direction"`): each
-  curvature votes with a direction, none sets the step alone, and adam, which drops the
-  scale anyway, follows the vote. Measured (`benchmark_tuner.py --gradient-quality 0,3`,
-  4 curvatures x 12 s at Table I): the cosine between the batch gradient and the loss's
-  slope over +-10 % steps is 0.42 with this vote, 0.32 with the plain mean and 0.02 with
-  the median-clipped mean; truncating backprop to 3 s windows gives 0.32, 0.31 and 0.04,
-  so the full horizon is the default.
+- Aggregate: the batch gradient is the mean of the environments' unit gradients
+  (`aggregate="direction"`): each curvature votes with a direction, none sets the step
+  alone, and adam, which drops the scale anyway, follows the vote. Chosen under the MuJoCo
+  contact, whose per-environment gradient norms spanned 1-300 on most curvatures and
+  1e4-4e11 on some; the cosines that chose it (0.42 vote, 0.32 mean, 0.02 clip) compared the
+  gradient with a permuted slope and mean nothing (docs/gradients.md). Under the smooth
+  contact (12 s, Table I, `benchmark_tuner.py --gradient-quality first_order`) the norms are
+  15, 10, 10, 15 and the vote and the plain mean both have cosine 0.98 with the loss's
+  +-10 % slope and >= 0.995 with its local slope; at 6 s, where one curvature's gradient is
+  15x the others', the vote has 0.6-0.7 against the local batch slope (it is not the batch
+  loss's gradient) and 0.86 against the +-10 % one, the mean 0.99 and 0.29.
 - Float32: the tuner's float32 gradient agrees with the float64 gradient to ~0.2 %, and the
   float64 gradient with float64 central differences to ~1e-6 (0.2 s in contact; tests).
-  The float32 loss itself is rough: it jumps by ~0.5 % between parameters 3e-3 apart in
-  log space (rounding amplified by the contact dynamics), so float32 finite differences,
-  and any gradient-free method, see noise that the gradient does not.
+  The float32 loss itself is rough: under the MuJoCo contact it jumped by ~0.5 % between
+  parameters 3e-3 apart in log space (rounding amplified by the contact dynamics); under the
+  smooth contact its rounding noise is ~1e-5 of the loss over 12 s (docs/gradients.md), so
+  float32 central differences resolve the slope for steps of 0.01-0.03 in log space.
+  Over 12 s the float32 gradient matches float64 to cosine 1.000 on three training
+  curvatures and 0.991 on the tilted plane (its first-contact transient).
 - Failures: an environment that fails (NaN / blow-up, `Trajectory.failed`) or whose gradient
   is not finite is left out of the batch mean of that step (counted in the step's report).
 """
