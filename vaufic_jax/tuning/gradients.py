@@ -40,8 +40,8 @@ sample):
   contact (12 s, Table I, `benchmark_tuner.py --gradient-quality first_order`) the norms are
   15, 10, 10, 15 and the vote and the plain mean both have cosine 0.98 with the loss's
   +-10 % slope and >= 0.995 with its local slope; at 6 s, where one curvature's gradient is
-  15x the others', the vote has 0.6-0.7 against the local batch slope (it is not the batch
-  loss's gradient) and 0.86 against the +-10 % one, the mean 0.99 and 0.29.
+  10-20x the others', the vote has 0.6-0.7 against the local batch slope (it is not the batch
+  loss's gradient) and 0.86 against the +-10 % one, the mean 0.99 and 0.29-0.38.
 - Float32: the tuner's float32 gradient agrees with the float64 gradient to ~0.2 %, and the
   float64 gradient with float64 central differences to ~1e-6 (0.2 s in contact; tests).
   The float32 loss itself is rough: under the MuJoCo contact it jumped by ~0.5 % between
