@@ -53,6 +53,33 @@ def plot_yz(traj, surface: surfaces.Surface, path: pathlib.Path, title: str = ""
     save_figure(fig, path, dpi=150)
 
 
+def _force_panel(ax, tr: dict[str, np.ndarray], true_alpha: float) -> None:
+    """Fig. 3c: the force along ee z, observer and true, against rho_frc f_d."""
+    t = tr["t_s"]
+    ax.plot(t, tr["rho_frc"] * tr["f_d_ee"][:, 2], "--", color="k", label=r"$\rho_{frc} f_d$")
+    ax.plot(t, tr["f_ext_ee"][:, 2], color="C0", lw=0.8, label="measured (observer)")
+    ax.plot(t, tr["f_true_ee"][:, 2], color="C1", lw=0.4, alpha=true_alpha,
+            label="true contact force")  # fmt: skip
+    ax.set_ylabel(r"$f_z^{ee}$ [N]")
+    ax.set_ylim(-5, 45)
+    ax.legend(loc="upper right", fontsize=7)
+
+
+def _tank_panel(ax, tr: dict[str, np.ndarray], params: ControllerParams) -> None:
+    """Fig. 3d: both tank levels with their limits (the last panel: it carries the t axis)."""
+    t = tr["t_s"]
+    ax.plot(t, tr["S_ti_j"], color="C0", label=r"$S_{t,i}$")
+    ax.plot(t, tr["S_tf_j"], color="C1", label=r"$S_{t,f}$")
+    for v, col, ls in (
+        (params.S_ti_max_j, "C0", ":"), (params.S_ti_min_j, "C0", ":"),
+        (params.S_tf_max_j, "C1", "--"), (params.S_tf_min_j, "C1", "--"),
+    ):  # fmt: skip
+        ax.axhline(float(v), color=col, ls=ls, lw=0.8)
+    ax.set_ylabel("tank energy [J]")
+    ax.set_xlabel("t [s]")
+    ax.legend(loc="upper right", fontsize=8)
+
+
 def plot_panels(traj, params: ControllerParams, path: pathlib.Path, title: str = "") -> None:
     """Fig. 3: a) rho_align, rho_frc; b) desired vs actual motion (base frame); c) shaped
     desired vs measured force along ee z; d) tank energies with their limits."""
@@ -71,23 +98,8 @@ def plot_panels(traj, params: ControllerParams, path: pathlib.Path, title: str =
         b.plot(t, 1e3 * tr["p_0_ee"][:, i], color=f"C{i}", lw=0.8, label=f"{n} actual")
     b.set_ylabel("position [mm]")
     b.legend(loc="upper left", fontsize=7, ncol=3)
-    c = axs[2]
-    c.plot(t, tr["rho_frc"] * tr["f_d_ee"][:, 2], "--", color="k", label=r"$\rho_{frc} f_d$")
-    c.plot(t, tr["f_ext_ee"][:, 2], color="C0", lw=0.8, label="measured (observer)")
-    c.plot(t, tr["f_true_ee"][:, 2], color="C1", lw=0.4, alpha=0.6, label="true contact force")
-    c.set_ylabel(r"$f_z^{ee}$ [N]")
-    c.set_ylim(-5, 45)
-    c.legend(loc="upper right", fontsize=7)
-    d = axs[3]
-    d.plot(t, tr["S_ti_j"], color="C0", label=r"$S_{t,i}$")
-    d.plot(t, tr["S_tf_j"], color="C1", label=r"$S_{t,f}$")
-    for v, col in ((params.S_ti_max_j, "C0"), (params.S_ti_min_j, "C0")):
-        d.axhline(float(v), color=col, ls=":", lw=0.8)
-    for v, col in ((params.S_tf_max_j, "C1"), (params.S_tf_min_j, "C1")):
-        d.axhline(float(v), color=col, ls="--", lw=0.8)
-    d.set_ylabel("tank energy [J]")
-    d.set_xlabel("t [s]")
-    d.legend(loc="upper right", fontsize=8)
+    _force_panel(axs[2], tr, true_alpha=0.6)
+    _tank_panel(axs[3], tr, params)
     for ax, tag in zip(axs, "abcd", strict=True):
         ax.text(0.005, 0.92, f"{tag})", transform=ax.transAxes, fontsize=9, va="top")
     if title:
@@ -121,25 +133,9 @@ def plot_scenario_panels(
     b2.set_ylabel(r"$\theta$ [deg]")
     lines = b.get_lines() + b2.get_lines()
     b.legend(lines, [ln.get_label() for ln in lines], loc="lower right", fontsize=7)
-    c = axs[2]
-    c.plot(t, tr["rho_frc"] * tr["f_d_ee"][:, 2], "--", color="k", label=r"$\rho_{frc} f_d$")
-    c.plot(t, tr["f_ext_ee"][:, 2], color="C0", lw=0.8, label="measured (observer)")
-    c.plot(t, tr["f_true_ee"][:, 2], color="C1", lw=0.4, alpha=0.7, label="true contact force")
-    c.set_ylabel(r"$f_z^{ee}$ [N]")
-    c.set_ylim(-5, 45)
-    c.legend(loc="upper right", fontsize=7)
-    d = axs[3]
-    d.plot(t, tr["S_ti_j"], color="C0", label=r"$S_{t,i}$")
-    d.plot(t, tr["S_tf_j"], color="C1", label=r"$S_{t,f}$")
-    for v, col, ls in (
-        (params.S_ti_max_j, "C0", ":"), (params.S_ti_min_j, "C0", ":"),
-        (params.S_tf_max_j, "C1", "--"), (params.S_tf_min_j, "C1", "--"),
-    ):  # fmt: skip
-        d.axhline(float(v), color=col, ls=ls, lw=0.8)
-    d.set_yscale("log")
-    d.set_ylabel("tank energy [J]")
-    d.set_xlabel("t [s]")
-    d.legend(loc="upper right", fontsize=8)
+    _force_panel(axs[2], tr, true_alpha=0.7)
+    _tank_panel(axs[3], tr, params)
+    axs[3].set_yscale("log")
     for ax, tag in zip(axs, "abcd", strict=True):
         for ts in realign_starts_s:
             ax.axvline(ts, color="0.5", ls=":", lw=0.8)
