@@ -33,6 +33,9 @@ N_SEQ = 240  # rollout length shared with test_controller_reference.py (one comp
 # of at most S - S_min < 31 J: 1.9e-6 J) and the sum's (ulp(32 J) / 2 = 1.9e-6 J), so a tank
 # ends at most ~4e-6 J below its lower limit, on any CPU (an FMA only drops a rounding).
 TANK_TOL_J = 1e-5
+# The same level, computed once for the record and once for the ledger: XLA may fuse the
+# two copies differently (FMA), so they may differ by one float32 ulp at <= 32 J.
+LEVEL_ULP_J = float(np.spacing(np.float32(32.0)))
 # A guarded port's injection vs its bound over the 240 steps of the hand-made trajectories
 # below: 240 S roundings (240 * 1.9e-6 J) plus the info signals' powers recomputed outside the
 # tank (a 6-term dot, 6 eps32 |v| |f| dt <= 6 * 6e-8 * 0.75 m/s * 150 N * 10 ms = 4e-7 J a
@@ -372,8 +375,8 @@ def _check_books_close(params, out, books, tol_j):
     ):
         closing = float(S0) + float(acc.stored_j) - float(acc.released_j) - float(acc.discarded_j)
         assert float(S[-1]) == pytest.approx(closing, abs=tol_j)
-        assert float(acc.min_j) == min(float(S0), float(np.min(S)))
-        assert float(acc.max_j) == max(float(S0), float(np.max(S)))
+        assert float(acc.min_j) == pytest.approx(min(float(S0), float(np.min(S))), abs=LEVEL_ULP_J)
+        assert float(acc.max_j) == pytest.approx(max(float(S0), float(np.max(S))), abs=LEVEL_ULP_J)
 
 
 def test_stiffness_variation_cycle_injects_energy_without_tanks(controller_fns):

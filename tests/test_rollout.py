@@ -93,6 +93,9 @@ def test_nan_env_is_flagged_and_frozen(setup):
     assert tr.fail_step[1] == 0 and tr.fail_step[0] == setup["cfg"].n_steps
 
 
+# The same level, computed once for the record and once for the ledger: XLA may fuse the
+# two copies differently (FMA), so they may differ by one float32 ulp at <= 32 J.
+LEVEL_ULP_J = float(np.spacing(np.float32(32.0)))
 # The tanks' books over the 500 float32 steps: each step rounds the level (ulp(32 J) / 2 =
 # 1.9e-6 J) and three sums (<= ulp of a few J), so the books close within 500 * 4 * 1.9e-6 J.
 BOOKS_TOL_J = 4e-3
@@ -108,8 +111,8 @@ def test_passivity_ledger_closes_over_the_loop(setup):
     for S0, S, acc in ((p.S_ti_0_j, tr.S_ti_j, led.impedance), (p.S_tf_0_j, tr.S_tf_j, led.force)):
         closing = float(S0) + float(acc.stored_j) - float(acc.released_j) - float(acc.discarded_j)
         assert float(S[-1]) == pytest.approx(closing, abs=BOOKS_TOL_J)
-        assert float(acc.min_j) == min(float(S0), float(S.min()))
-        assert float(acc.max_j) == max(float(S0), float(S.max()))
+        assert float(acc.min_j) == pytest.approx(min(float(S0), float(S.min())), abs=LEVEL_ULP_J)
+        assert float(acc.max_j) == pytest.approx(max(float(S0), float(S.max())), abs=LEVEL_ULP_J)
     assert float(led.force.released_j) > 0 and float(led.damping_j) > 0  # the ports worked
     assert float(led.impedance.min_j) >= float(p.S_ti_min_j)
     assert float(led.force.min_j) >= float(p.S_tf_min_j) - passivity.EXCESS_TOL_J
