@@ -53,8 +53,8 @@ class LoopConfig:
     """Static configuration of the loop (part of the jit cache key).
 
     vision: a mode of `vision.modes.VISION_MODES`: "jax" (depth frames cast against the
-      height field, JAX PCA pipeline), "oracle" (the analytic normal under the tool, no
-      camera: for fast batched studies), "none", or "external" (a host pipeline, e.g.
+      height field, JAX PCA pipeline), "oracle" (the exact surface's segment normal under
+      the tool, `vision.oracle`, no camera: for fast batched studies), "none", or "external" (a host pipeline, e.g.
       Open3D, sets the held output between chunks).
     contact: a model of `contact.CONTACT_MODELS`: "mujoco" (MJX's constraint contact of the
       pad spheres with the height field) or "smooth" (a penalty contact of the pad face with

@@ -17,8 +17,8 @@ and it does each step the same way (module docstring of `rollout`):
     momentum observer                  with M_k, qd_k, qd_k+1 and the applied torque
 
 so the integration is the one MJX does (mjx.step's work after the controller), in float64.
-Vision: "oracle" is the analytic surface normal under the ee (as `rollout._capture` in
-oracle mode: normal into the surface, l_s = 0), "none" keeps theta = l_s = 0. A frame is
+Vision: "oracle" is `vision.oracle`'s fitted plane under the ee (as the MJX loop's oracle
+mode: normal into the surface, l_s = 0), "none" keeps theta = l_s = 0. A frame is
 captured at k % period == 0 and released at capture + latency.
 
 Contact: "mujoco" is C MuJoCo's collision of the pad spheres with the height field (MJX has
@@ -56,6 +56,7 @@ from vaufic_jax.reference import numpy_controller as npc
 from vaufic_jax.rollout import CONTACT_FORCE_N, LoopConfig, Scene
 from vaufic_jax.scenes import grid, surfaces
 from vaufic_jax.sensing import DEFAULT_OBSERVER_GAIN_PER_S, DEFAULT_WRENCH_DAMPING
+from vaufic_jax.vision import oracle
 
 _QVEL_BLOWUP_RAD_S = 20.0  # as the MJX loop
 LAMBDA_EPS = 1e-5  # regularisation of J M^-1 J^T, as robot.ee_kinematics_mjx
@@ -221,7 +222,7 @@ def reference_rollout(
 
         if vision == "oracle":
             if k % vision_period_steps == 0:
-                n_new = -np.asarray(surfaces.normal_0(surface, p), float)
+                n_new = oracle.oracle_normal_0_np(surface, p, R[:, 2])
                 vis.update(pn=n_new, pl=0.0, pok=True, release=k + vision_latency_steps)
             if k == vis["release"] and vis["pok"]:
                 vis.update(n=vis["pn"], l=vis["pl"], ok=True)

@@ -1,8 +1,8 @@
 """The loop's vision modes: one table entry each, validated once (`vision_mode`).
 
     "jax"       depth frames cast against the height field, JAX PCA pipeline (in the loop)
-    "oracle"    the analytic normal under the tool, no camera, l_s = 0 (in the loop; fast
-                batched studies)
+    "oracle"    the plane the pipeline fits to the exact surface under the tool (`oracle`), no
+                camera, l_s = 0 (in the loop; fast batched studies)
     "none"      no vision: theta = l_s = 0
     "external"  a host pipeline (Open3D, `rollout_host`) sets the held output between
                 jitted blocks; `rollout.rollout` alone cannot run it
@@ -18,8 +18,8 @@ from collections.abc import Callable
 
 import jax.numpy as jnp
 
-from vaufic_jax.scenes import grid, surfaces
-from vaufic_jax.vision import pipeline_jax
+from vaufic_jax.scenes import grid
+from vaufic_jax.vision import oracle, pipeline_jax
 from vaufic_jax.vision.camera import CameraIntrinsics
 from vaufic_jax.vision.depth_noise import DepthNoiseParams
 from vaufic_jax.vision.types import VisionConfigError
@@ -38,8 +38,10 @@ class VisionMode:
 
 def _capture_oracle(m, d, surface, key, config, ids):
     del m, key, config
-    n_up = surfaces.normal_0(surface, d.site_xpos[ids.ee_site])
-    return -n_up, jnp.zeros((), n_up.dtype), jnp.asarray(True)
+    p_0_ee = d.site_xpos[ids.ee_site]
+    z_0_ee = d.site_xmat[ids.ee_site].reshape(3, 3)[:, 2]
+    n_0 = oracle.oracle_normal_0(surface, p_0_ee, z_0_ee)
+    return n_0, jnp.zeros((), n_0.dtype), jnp.asarray(True)
 
 
 def _capture_jax(m, d, surface, key, config, ids):
@@ -59,7 +61,9 @@ def _capture_jax(m, d, surface, key, config, ids):
 
 VISION_MODES: dict[str, VisionMode] = {
     "jax": VisionMode("jax", "flange depth camera (JAX ray caster) + JAX PCA", _capture_jax),
-    "oracle": VisionMode("oracle", "analytic normal under the tool, l_s = 0", _capture_oracle),
+    "oracle": VisionMode(
+        "oracle", "exact surface under the tool, fitted plane, l_s = 0", _capture_oracle
+    ),
     "none": VisionMode("none", "no vision (theta = l_s = 0)", None),
     "external": VisionMode("external", "host pipeline (Open3D) beside the loop", None, True),
 }
