@@ -8,6 +8,7 @@ import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
 import jax
 import jax.numpy as jnp
 import numpy as np
+import pytest
 from vaufic_jax.scenes import sampler, surfaces
 
 from vaufic_jax.vision import oracle
@@ -77,8 +78,11 @@ def test_oracle_sees_the_plateau_at_a_step_edge():
     assert tilt_or.max() < 2.0  # the oracle: the plateaus' normal (measured <= 1 deg)
 
 
-def test_oracle_is_differentiable_in_the_tool_pose():
-    s = surfaces.paper_surface()
+@pytest.mark.parametrize("kind", ["paper", "flat", "step"])
+def test_oracle_is_differentiable_in_the_tool_pose(kind):
+    """Finite gradients everywhere (on a plane every normal equals the mean: an angle's
+    derivative is infinite there), and equal to central differences where the normal turns."""
+    s = {"paper": surfaces.paper_surface(), "flat": surfaces.flat(), "step": surfaces.step()}[kind]
     p0 = _on_surface(s, surfaces.P_0_SURFACE[None, :2] + np.array([[0.0, 0.03]]))[0]
 
     def tilt(y):
@@ -86,9 +90,13 @@ def test_oracle_is_differentiable_in_the_tool_pose():
         return n[1]
 
     g = jax.grad(tilt)(0.0)
-    h = 1e-3
-    fd = (tilt(h) - tilt(-h)) / (2 * h)
-    assert np.isfinite(g) and abs(g - fd) <= 0.05 * abs(fd) + 1e-4
+    assert np.isfinite(g)
+    if kind == "paper":
+        h = 1e-3
+        fd = (tilt(h) - tilt(-h)) / (2 * h)
+        assert abs(g - fd) <= 0.05 * abs(fd) + 1e-4
+    jac = jax.jacobian(lambda p: oracle.oracle_normal_0(s, p, DOWN))(p0)
+    assert np.all(np.isfinite(np.asarray(jac)))
 
 
 def test_reference_loop_oracle_is_the_loop_oracle():

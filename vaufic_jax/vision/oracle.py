@@ -3,8 +3,8 @@
 No camera, no ray casting, no noise, no occlusion: the exact surface's normals are sampled on a
 grid around the tool, weighted by the pipeline's patch (`pipeline_jax.patch_weights`: within
 `patch_radius_m` of the tool axis, smooth edge), and averaged robustly in normal space: the
-patch's mean normal, then `ORACLE_N_IRLS` reweightings by 1 / (1 + (angle / s)^4) of each
-normal's angle to the current mean (s = `ORACLE_ANGLE_SCALE_RAD`). The output is that mean,
+patch's mean normal, then `ORACLE_N_IRLS` reweightings by 1 / (1 + (a / s)^4) of each
+normal's angle a to the current mean (s = `ORACLE_ANGLE_SCALE_RAD`). The output is that mean,
 into the surface; l_s = 0.
 
 Why not the analytic normal at the point under the tool (docs/paper_readings.md, "The
@@ -69,9 +69,11 @@ def oracle_normal_0(
     N_0 = jax.vmap(lambda p: surfaces.normal_0(surface, p))(P_0)  # (N, 3) upward
     n_up = _unit(w0 @ N_0)
     for _ in range(ORACLE_N_IRLS):
-        cos = jnp.clip(N_0 @ n_up, -1.0, 1.0)
-        angle = jnp.arctan2(jnp.sqrt(jnp.maximum(1.0 - cos * cos, 0.0)), cos)
-        w = w0 / (1.0 + (angle / ORACLE_ANGLE_SCALE_RAD) ** 4)
+        # The squared chord |n_i - n|^2 = 4 sin^2(a / 2) stands for a^2 (1 % off at 30 deg):
+        # smooth where a normal equals the mean (every normal on a plane), where a itself
+        # (acos, or atan2 of a sqrt) has an infinite derivative and its gradient is NaN.
+        chord2 = jnp.sum((N_0 - n_up[None, :]) ** 2, -1)
+        w = w0 / (1.0 + (chord2 / ORACLE_ANGLE_SCALE_RAD**2) ** 2)
         n_up = _unit(w @ N_0)
     analytic = surfaces.normal_0(surface, p_0_ee)
     return -jnp.where(jnp.all(jnp.isfinite(n_up)), n_up, analytic)
