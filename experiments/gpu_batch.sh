@@ -11,6 +11,8 @@
 #   bash experiments/gpu_batch.sh batch10k "$OUT/batch_10k"     # 10,000 curvatures, oracle vision
 #   bash experiments/gpu_batch.sh throughput "$OUT/bench"       # benchmark.py sweep + profile
 #   bash experiments/gpu_batch.sh trace "$OUT/trace"            # XLA profile of one batch run
+#   bash experiments/gpu_batch.sh tunecost "$OUT/tunecost"      # gradient vs forward cost
+#   bash experiments/gpu_batch.sh tuners "$OUT/tuners" [ARGS]   # adam vs CMA-ES benchmark
 # Each run prints its own wall time; batch10k's summary.json holds compile, run, device busy
 # and idle times and both rates (end to end, and on the device).
 set -euo pipefail
@@ -62,6 +64,20 @@ case "$cmd" in
       --duration 1 --seed 0 --out "$out" --no-progress --profile "$out/xla_trace" 2>&1 \
       | tee "$out.log"
     tar -C "$out" -czf "$out/xla_trace.tgz" xla_trace && rm -rf "$out/xla_trace"
+    ;;
+  tunecost)
+    out="${2:?output folder}"
+    # One gradient of the training batch against its forward loss, one environment at a time
+    # (lax.map) and the batch vmapped (--env-batch), each in its own process.
+    shift 2
+    PYTHONPATH="$site" python3 tuning/benchmark_tuner.py --out "$out" --cost-only \
+      --measure-cost "$@" 2>&1 | tee "$out.log"
+    ;;
+  tuners)
+    out="${2:?output folder}"
+    # adam (gradients through the loop) vs CMA-ES, 3 seeds, the same rollout budget.
+    shift 2
+    PYTHONPATH="$site" python3 tuning/benchmark_tuner.py --out "$out" "$@" 2>&1 | tee "$out.log"
     ;;
   *)
     echo "unknown command $cmd" >&2

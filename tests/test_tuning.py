@@ -217,8 +217,9 @@ def test_settled_force_and_impact_terms_on_a_known_contact():
         dataclasses.replace(tr, f_true_ee=tr.f_true_ee.at[:, 2].set(f)),
         controller.make_params(), tuning.LossConfig())["impact"])(jnp.asarray(f_true))  # fmt: skip
     assert float(jnp.sum(g)) == 1.0 and float(g[np.argmax(f_true)]) == 1.0  # the peak's
-    # the default objective is unchanged: the new terms weigh 0
-    assert all(getattr(tuning.LossConfig(), k) == 0 for k in ("force_settled", "impact"))
+    # the default objective: the settled terms and the impact, not the whole-run force term
+    d = tuning.LossConfig()
+    assert d.force == 0 and min(d.force_settled, d.force_true_settled, d.impact) > 0
 
 
 def test_settled_loss_terms_agree_with_the_batch_metrics():
@@ -399,7 +400,9 @@ CMA_DATA = ((jnp.array([0.2, 0.4]), jnp.zeros(2)), jnp.zeros((2, 2), jnp.uint32)
 
 
 def _cma_tune(tmp_path, steps, resume=False, seed=SEED):
-    cfg = tuning.TunerConfig(method="cmaes", steps=steps, n_train=2, seed=seed)
+    cfg = tuning.TunerConfig(
+        names=tuning.DEFAULT_NAMES, method="cmaes", steps=steps, n_train=2, seed=seed
+    )
     f = tuning.make_population_value(_quadratic_loss)
     return tuning.tune(
         cfg, tmp_path, resume=resume, progress=False, population_value=f, data=CMA_DATA
@@ -596,3 +599,36 @@ def test_optimize_gains_quick_defaults_and_overrides():
     assert cfg == tuning.TunerConfig(
         method="cmaes", estimator=tuning.EstimatorConfig(name="alpha_order")
     )
+
+
+def test_env_batch_gives_the_same_gradient_as_one_at_a_time():
+    """lax.map one environment at a time vs vmapped in pairs: the same per-env values and
+    gradients (a quadratic stand-in for the loop, so only the batching differs)."""
+    theta = {"C_m": jnp.asarray(0.5), "K_max_ee": jnp.arange(6.0)}
+    scenes = (jnp.array([1.0, 5.0, 7.0]), jnp.array([0.0, 1.0, 0.0]))  # the 2nd failed
+    keys = jnp.zeros((3, 2), jnp.uint32)
+    g1 = tuning.make_env_value_and_grad(_fake_loss)(theta, scenes, keys)
+    g2 = tuning.make_env_value_and_grad(_fake_loss, env_batch=2)(theta, scenes, keys)
+    for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g2), strict=True):
+        np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
+    with pytest.raises(tuning.TuningError, match="env_batch"):
+        tuning.TunerConfig(env_batch=0).validate()
+
+
+@pytest.mark.slow
+def test_heldout_in_the_reference_loop_matches_the_mjx_loop():
+    """The C reference loop's held-out evaluation (transfer) against the MJX loop's on the
+    same curvature, oracle vision, 0.6 s through the first contact: the same metrics within
+    the two loops' agreement (tests/test_reference_loop.py: float32 vs float64, and the
+    contact's impact amplifies the difference)."""
+    cfg = tuning.TunerConfig(n_heldout=1, eval_duration_s=0.6)
+    cand = {"table1": controller.make_params()}
+    mjx = tuning.heldout(cfg, cand, vision="oracle", contact="smooth")
+    ref = tuning.heldout(cfg, cand, vision="oracle", contact="smooth", loop="reference")
+    assert ref["loop"] == "reference" and ref["vision"] == "oracle"
+    a, b = mjx["table1"]["per_env"][0], ref["table1"]["per_env"][0]
+    assert a.keys() == b.keys() and b["failed"] == 0.0
+    for k in ("motion_mae_x_mm", "motion_mae_y_mm", "force_mae_n", "impact_peak_n"):
+        assert abs(a[k] - b[k]) <= 0.05 * abs(a[k]) + 1e-3, (k, a[k], b[k])
+    with pytest.raises(tuning.TuningError, match="loop"):
+        tuning.heldout(cfg, cand, loop="c")

@@ -77,13 +77,18 @@ def _rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # KiB on Linux
 
 
-def child(mode: str, n: int, duration_s: float, checkpoint: bool, contact: str) -> dict:
+def child(
+    mode: str, n: int, duration_s: float, checkpoint: bool, contact: str, env_batch: int
+) -> dict:
     """One measurement in this process: compile, then one call."""
     cfg = tuning.TunerConfig(contact=contact)
     scenes, keys, _, base, loss = _setup(n, duration_s, cfg, checkpoint)
     theta = tuning.from_params(base, cfg.names)
     rss0 = _rss_gb()
-    f = tuning.make_value(loss) if mode == "forward" else tuning.make_value_and_grad(loss)
+    if mode == "forward":
+        f = tuning.make_value(loss, env_batch)
+    else:
+        f = tuning.make_value_and_grad(loss, env_batch=env_batch)
     t0 = time.perf_counter()
     compiled = f.lower(theta, scenes, keys).compile()
     compile_s = time.perf_counter() - t0
@@ -91,33 +96,36 @@ def child(mode: str, n: int, duration_s: float, checkpoint: bool, contact: str) 
     out, run_s = _timed(compiled, theta, scenes, keys)
     return {
         "mode": mode, "n_envs": n, "duration_s": duration_s, "checkpoint": checkpoint,
-        "contact": contact,
+        "contact": contact, "env_batch": env_batch,
         "compile_s": compile_s, "run_s": run_s, "env_steps_per_s": n * duration_s * 1e3 / run_s,
         "rss_before_compile_gb": rss0, "rss_peak_after_compile_gb": rss_compile,
         "rss_peak_gb": _rss_gb(), "loss": float(out[0]), "ok": np.asarray(out[-1]["ok"]).tolist(),
     }  # fmt: skip
 
 
-def measure_cost(n: int, duration_s: float, extra: list[str], contact: str) -> dict:
+def measure_cost(n: int, duration_s: float, extra: list[str], contact: str, env_batch: int) -> dict:
+    """Forward and gradient of n curvatures x duration_s, each in its own process, env_batch
+    environments vmapped together in both; `extra` adds "mode:duration:checkpoint[:batch]"."""
     runs = {}
-    modes = [("forward", duration_s, True), ("grad", duration_s, True)]
-    for spec in extra:  # e.g. "grad:2:0" = gradient, 2 s, no checkpoint
-        m, d, c = spec.split(":")
-        modes.append((m, float(d), c == "1"))
-    for mode, d, ck in modes:
+    modes = [("forward", duration_s, True, env_batch), ("grad", duration_s, True, env_batch)]
+    for spec in extra:  # e.g. "grad:2:0" = gradient, 2 s, no checkpoint; "grad:2:1:8"
+        m, d, c, *b = spec.split(":")
+        modes.append((m, float(d), c == "1", int(b[0]) if b else env_batch))
+    for mode, d, ck, b in modes:
         cmd = [sys.executable, __file__, "--child", mode, "--cost-n", str(n)]
         cmd += ["--cost-duration", str(d), "--cost-checkpoint", str(int(ck))]
-        cmd += ["--contact", contact]
-        print("measuring", mode, f"{n} envs x {d} s, checkpoint={ck}", flush=True)
+        cmd += ["--contact", contact, "--env-batch", str(b)]
+        print("measuring", mode, f"{n} envs x {d} s, checkpoint={ck}, env_batch={b}", flush=True)
         res = subprocess.run(cmd, capture_output=True, text=True, check=False)
         line = [ln for ln in res.stdout.splitlines() if ln.startswith("{")]
+        name = f"{mode}_{d:g}s_ckpt{int(ck)}_batch{b}"
         if res.returncode or not line:
-            runs[f"{mode}_{d:g}s_ckpt{int(ck)}"] = {"error": res.stderr[-2000:]}
+            runs[name] = {"error": res.stderr[-2000:]}
             continue
-        runs[f"{mode}_{d:g}s_ckpt{int(ck)}"] = r = json.loads(line[-1])
+        runs[name] = r = json.loads(line[-1])
         print(json.dumps(r), flush=True)
-    fwd = runs.get(f"forward_{duration_s:g}s_ckpt1", {})
-    grd = runs.get(f"grad_{duration_s:g}s_ckpt1", {})
+    fwd = runs.get(f"forward_{duration_s:g}s_ckpt1_batch{env_batch}", {})
+    grd = runs.get(f"grad_{duration_s:g}s_ckpt1_batch{env_batch}", {})
     out = {"runs": runs, "machine": report.machine()}
     if "run_s" in fwd and "run_s" in grd:
         out["grad_over_forward_time"] = grd["run_s"] / fwd["run_s"]
@@ -150,7 +158,7 @@ def tuner_vs_cmaes(a: argparse.Namespace) -> dict:
     est = tuning.EstimatorConfig(name=a.estimator, samples=a.samples, sigma=a.sigma)
     cfg = tuning.TunerConfig(
         n_train=a.n_train, duration_s=a.duration, vision=a.vision, contact=a.contact,
-        estimator=est.validate(),
+        estimator=est.validate(), env_batch=a.env_batch,
         truncate_s=(a.truncate or None) if a.estimator == "truncated" else None,
     ).validate()  # fmt: skip
     scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, a.n_train)
@@ -162,10 +170,10 @@ def tuner_vs_cmaes(a: argparse.Namespace) -> dict:
     pop_size = cfg.population_size(n_dims) if not a.population else a.population
     forward = loss  # truncation cuts only the backward pass
     t0 = time.perf_counter()
-    value = tuning.make_value(forward).lower(theta0, scenes, keys).compile()
+    value = tuning.make_value(forward, cfg.env_batch).lower(theta0, scenes, keys).compile()
     t1 = time.perf_counter()
     vg = (
-        tuning.make_value_and_grad(loss, cfg.clip_factor, cfg.aggregate, est)
+        tuning.make_value_and_grad(loss, cfg.clip_factor, cfg.aggregate, est, cfg.env_batch)
         .lower(theta0, scenes, keys, key0)
         .compile()
     )
@@ -372,7 +380,10 @@ def main() -> None:
     ap.add_argument("--cost-n", type=int, default=8)
     ap.add_argument("--cost-duration", type=float, default=20.0)
     ap.add_argument("--cost-checkpoint", type=int, default=1)
-    ap.add_argument("--cost-extra", nargs="*", default=[], help='e.g. "grad:2:0" "grad:2:1"')
+    ap.add_argument("--cost-extra", nargs="*", default=[],
+                    help='mode:duration:checkpoint[:env_batch], e.g. "grad:2:0" "grad:2:1:8"')  # fmt: skip
+    ap.add_argument("--env-batch", type=int, default=1,
+                    help="environments vmapped together in the forward and gradient passes")  # fmt: skip
     ap.add_argument(
         "--gradient-quality",
         default="",
@@ -391,7 +402,7 @@ def main() -> None:
     a = ap.parse_args()
     if a.child:
         print(json.dumps(child(a.child, a.cost_n, a.cost_duration, bool(a.cost_checkpoint),
-                               a.contact)))  # fmt: skip
+                               a.contact, a.env_batch)))  # fmt: skip
         return
     if a.out is None:
         ap.error("--out is required")
@@ -407,7 +418,7 @@ def main() -> None:
         gq = gradient_quality(a)
         (a.out / "gradient_quality.json").write_text(json.dumps(gq, indent=1))
     if a.measure_cost or (a.cost_only and not a.gradient_quality):
-        cost = measure_cost(a.cost_n, a.cost_duration, a.cost_extra, a.contact)
+        cost = measure_cost(a.cost_n, a.cost_duration, a.cost_extra, a.contact, a.env_batch)
         (a.out / "cost.json").write_text(json.dumps(cost, indent=1))
         print(json.dumps({k: v for k, v in cost.items() if k != "runs"}, indent=1))
 

@@ -6,7 +6,9 @@ of the whole loop, or CMA-ES (evosax) with the population vmapped through the lo
 
 Trains on sampled curvatures (smooth law, 1 solver iteration, checkpointed steps; see
 `vaufic_jax.tuning`), then evaluates Table I and the tuned gains (the training step or
-candidate of lowest loss) on held-out curvatures with the exact law for 20 s. Writes
+candidate of lowest loss) on held-out curvatures with the exact law for 20 s, and with
+--transfer-contact / --transfer-reference under other contact models and in the C reference
+loop. --resume with --steps no larger than the checkpoint's re-evaluates a finished run. Writes
 DIR/checkpoint/{params.json,state.npz} after every step (generation), DIR/summary.json,
 DIR/loss.png and DIR/heldout.png.
 
@@ -87,13 +89,21 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap.add_argument("--eval-contact", default=d.eval_contact, choices=sorted(CONTACT_MODELS),
                     help="held-out evaluation's contact model (default: the loop's)")  # fmt: skip
     ap.add_argument("--no-checkpoint", action="store_true", help="no jax.checkpoint per step")
+    ap.add_argument("--env-batch", type=int, default=d.env_batch,
+                    help="adam: environments vmapped together (1: least memory; n-train: "
+                    "one pass, fastest on a GPU)")  # fmt: skip
     ap.add_argument("--truncate", type=float, default=d.truncate_s,
                     help="truncated backprop window, s (0: full horizon)")  # fmt: skip
-    ap.add_argument("--force-gains", action="store_true", help="also tune K_p, K_i, delta_c")
+    ap.add_argument("--no-force-gains", action="store_true",
+                    help="tune K_max, C_m, alpha, xi, gamma only (not K_p, K_i, delta_c)")  # fmt: skip
     ap.add_argument("--loss-config", type=pathlib.Path, help="JSON of LossConfig fields")
     ap.add_argument("--weights", default="", help='e.g. "force=1,motion=0.02,contact=5"')
     ap.add_argument("--transfer-contact", nargs="*", default=[], choices=sorted(CONTACT_MODELS),
                     help="also evaluate the held-out set under these contact models")  # fmt: skip
+    ap.add_argument("--transfer-reference", nargs="*", default=[], choices=sorted(CONTACT_MODELS),
+                    help="also evaluate the held-out set in the C reference loop (oracle "
+                    "vision) under these contact models, and the MJX loop with the same "
+                    "vision beside it")  # fmt: skip
     ap.add_argument("--n-heldout", type=int, default=d.n_heldout)
     ap.add_argument("--heldout-seed", type=int, default=d.heldout_seed)
     ap.add_argument("--eval-duration", type=float, default=d.eval_duration_s)
@@ -105,7 +115,7 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     if a.loss_config:
         loss = tuning.LossConfig.from_dict(json.loads(a.loss_config.read_text()))
     loss = loss.with_overrides(a.weights)
-    names = tuning.DEFAULT_NAMES + (tuning.FORCE_NAMES if a.force_gains else ())
+    names = tuning.DEFAULT_NAMES + (() if a.no_force_gains else tuning.FORCE_NAMES)
     est = tuning.EstimatorConfig(
         name=a.estimator, samples=a.samples, sigma=a.smoothing_sigma, bias_tol=a.bias_tol
     )
@@ -115,7 +125,7 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
         clip_factor=a.clip_factor or None, estimator=est, seed=a.seed, population=a.population,
         sigma0=a.sigma0, temperature=a.temperature, vision=a.vision, contact=a.contact,
         eval_contact=a.eval_contact,
-        checkpoint=not a.no_checkpoint, truncate_s=a.truncate or None, loss=loss,
+        checkpoint=not a.no_checkpoint, env_batch=a.env_batch, truncate_s=a.truncate or None, loss=loss,
         n_heldout=a.n_heldout, heldout_seed=a.heldout_seed, eval_duration_s=a.eval_duration,
     ).validate()  # fmt: skip
     return cfg, a
@@ -158,6 +168,11 @@ def main() -> None:
         summary["transfer"] = {
             c: tuning.compare(cfg, table1, res.best_params, contact=c) for c in a.transfer_contact
         }
+        for c in a.transfer_reference:  # the reference loop runs oracle vision only
+            for loop in ("mjx", "reference"):
+                summary["transfer"][f"{loop}_oracle_{c}"] = tuning.compare(
+                    cfg, table1, res.best_params, contact=c, vision="oracle", loop=loop
+                )
         for name, h in {ho["contact"]: ho, **summary["transfer"]}.items():
             print(f"held-out, {name} contact:")
             for k, g in h["goals"].items():

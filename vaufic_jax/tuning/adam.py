@@ -68,7 +68,7 @@ def tune_adam(
     scenes, keys = data if data is not None else scenes_from_seed(cfg.train_seed, cfg.n_train)[:2]
     if value_and_grad is None:
         value_and_grad = make_value_and_grad(
-            training_loss(cfg, base), cfg.clip_factor, cfg.aggregate, cfg.estimator
+            training_loss(cfg, base), cfg.clip_factor, cfg.aggregate, cfg.estimator, cfg.env_batch
         )
     opt = optimizer(cfg)
     theta = from_params(base, cfg.names)

@@ -11,7 +11,7 @@ from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.controller import ControllerParams
 from vaufic_jax.tuning.gradients import AGGREGATES, DEFAULT_TRUNCATE_S, EstimatorConfig
 from vaufic_jax.tuning.loss import LossConfig
-from vaufic_jax.tuning.params import DEFAULT_NAMES, Theta, TuningError, check_names
+from vaufic_jax.tuning.params import DEFAULT_NAMES, FORCE_NAMES, Theta, TuningError, check_names
 from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 METHODS = ("adam", "cmaes")
@@ -27,6 +27,10 @@ def default_population(n_dims: int) -> int:
 class TunerConfig:
     """Everything a tuning run depends on (saved with its checkpoint; resume checks it).
 
+    names: the tuned parameter groups: the monitor's and stiffness's (`DEFAULT_NAMES`) and
+      the force PI's (`FORCE_NAMES`) by default: without K_p, K_i the settled force error
+      cannot fall (measured: README, "Tuning the gains").
+
     steps: adam updates, or CMA-ES generations (method="cmaes").
     estimator: how adam's per-curvature gradients are estimated (gradients.py).
     truncate_s: the backward pass cut every truncate_s of simulated time (None: the full
@@ -34,25 +38,29 @@ class TunerConfig:
     seed: the tuner's own randomness (CMA-ES samples, the sampled estimators' noise).
     population: CMA-ES candidates per generation (0: `default_population`).
     sigma0: CMA-ES's initial step size in log space (0.2: ~20 % per parameter).
+    env_batch: adam's environments taken together (vmapped) in the scan over the training
+      batch (`gradients.make_env_value_and_grad`): 1 holds one environment's tape in memory;
+      the batch size runs the batch in one pass (the fastest where memory allows).
     bound_penalty: CMA-ES candidates are scored at their projection onto the box (as every
       theta is, `to_params`) plus bound_penalty * |theta - project(theta)|^2 [per log-unit^2],
       so the search distribution does not drift where the loss is flat.
     """
 
-    names: tuple[str, ...] = DEFAULT_NAMES
+    names: tuple[str, ...] = DEFAULT_NAMES + FORCE_NAMES
     method: str = "adam"
     steps: int = 20
     n_train: int = 4
     train_seed: int = 0
     duration_s: float = 12.0  # simulated s per training rollout (rho_align ramps over ~8 s)
     learning_rate: float = 0.1  # adam, in log space: ~10 % per step at most
-    aggregate: str = "direction"  # how per-env gradients combine (gradients.combine)
+    aggregate: str = "mean"  # how per-env gradients combine (gradients.combine)
     clip_factor: float | None = 3.0  # aggregate="clip": x the batch median norm
     temperature: float = 0.05  # smooth-law width
     vision: str = "jax"
     contact: str = "smooth"  # training rollouts' contact model (vaufic_jax.contact)
     eval_contact: str | None = None  # held-out evaluation's (None: the loop's default)
     checkpoint: bool = True
+    env_batch: int = 1
     truncate_s: float | None = None  # truncated backprop window [s] (None: full horizon)
     estimator: EstimatorConfig = EstimatorConfig()
     seed: int = 0
@@ -70,8 +78,10 @@ class TunerConfig:
         self.estimator.validate()
         if self.method not in METHODS:
             raise TuningError(f"method must be one of {METHODS}, got {self.method!r}")
-        if self.steps < 0 or self.n_train < 1 or self.n_heldout < 0:
-            raise TuningError("steps >= 0, n_train >= 1 and n_heldout >= 0 are needed")
+        if self.steps < 0 or self.n_train < 1 or self.n_heldout < 0 or self.env_batch < 1:
+            raise TuningError(
+                "steps >= 0, n_train >= 1, n_heldout >= 0 and env_batch >= 1 are needed"
+            )
         if self.train_seed == self.heldout_seed:
             raise TuningError("the held-out seed must differ from the training seed")
         if self.truncate_s is not None and not 0 < self.truncate_s <= self.duration_s:

@@ -31,17 +31,14 @@ sample):
   included).
 - Batch: each environment's gradient is taken separately inside `lax.map` (a scan over the
   environments) and averaged, so memory is one environment's tape and not the batch's.
-- Aggregate: the batch gradient is the mean of the environments' unit gradients
-  (`aggregate="direction"`): each curvature votes with a direction, none sets the step
-  alone, and adam, which drops the scale anyway, follows the vote. Chosen under the MuJoCo
-  contact, whose per-environment gradient norms spanned 1-300 on most curvatures and
-  1e4-4e11 on some; the cosines that chose it (0.42 vote, 0.32 mean, 0.02 clip) compared the
-  gradient with a permuted slope and mean nothing (docs/gradients.md). Under the smooth
-  contact (12 s, Table I, `benchmark_tuner.py --gradient-quality first_order`) the norms are
-  15, 10, 10, 15 and the vote and the plain mean both have cosine 0.98 with the loss's
-  +-10 % slope and >= 0.995 with its local slope; at 6 s, where one curvature's gradient is
-  10-20x the others', the vote has 0.6-0.7 against the local batch slope (it is not the batch
-  loss's gradient) and 0.86 against the +-10 % one, the mean 0.99 and 0.29-0.38.
+- Aggregate: the batch gradient is the mean of the environments' gradients
+  (`aggregate="mean"`, the gradient of the batch loss). Under the smooth contact (Table I,
+  `benchmark_tuner.py --gradient-quality first_order`) its cosine with the batch loss's slope
+  is 0.98 (h = 0.1) to 1.000 (h = 0.01) at 12 s and 0.99 at h = 0.01 at 6 s, where one
+  curvature's gradient is 10-20x the others' and the unit-gradient vote (`"direction"`)
+  scores 0.71 and the median clip (`"clip"`) 0.92 (docs/gradients.md, "Decided"). The vote
+  and the clip remain for the MuJoCo contact, whose per-environment norms spanned 1-300 on
+  most curvatures and 1e4-4e11 on some, where one environment would otherwise set the step.
 - Float32: the tuner's float32 gradient agrees with the float64 gradient to ~0.2 %, and the
   float64 gradient with float64 central differences to ~1e-6 (0.2 s in contact; tests).
   The float32 loss itself is rough: under the MuJoCo contact it jumped by ~0.5 % between
@@ -251,11 +248,13 @@ def combine(
 
 
 def make_env_value_and_grad(
-    loss_fn: Callable, estimator: EstimatorConfig = EstimatorConfig()
+    loss_fn: Callable, estimator: EstimatorConfig = EstimatorConfig(), env_batch: int = 1
 ) -> Callable:
     """Jitted f(theta, scenes, keys, key=None) -> (values (n,), terms {name: (n,)}, grads
     (n, ...), norms (n,), ok (n,) bool, info {name: (n,)}): each environment's `estimator`
-    inside `lax.map` (one environment at a time; a sampled estimator vmaps its K + 1 copies);
+    inside `lax.map`, env_batch environments at a time (vmapped; 1: one environment's tape in
+    memory, the default; the batch: one pass, fastest where memory allows, e.g. on a GPU; a
+    sampled estimator vmaps its K + 1 copies in addition);
     ok is False where the environment failed or a value or gradient is not finite. key: the
     estimator's randomness (folded with the environment index; None: PRNGKey(0)).
     loss_fn: one environment's loss (theta, scene, key) -> (value, (terms, failed))."""
@@ -276,7 +275,7 @@ def make_env_value_and_grad(
     def f(theta, scenes, keys, key=None):
         key = jax.random.PRNGKey(0) if key is None else key
         est_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(keys.shape[0]))
-        return jax.lax.map(lambda a: one(theta, *a), (scenes, keys, est_keys))
+        return jax.lax.map(lambda a: one(theta, *a), (scenes, keys, est_keys), batch_size=env_batch)
 
     return f
 
@@ -286,6 +285,7 @@ def make_value_and_grad(
     clip_factor: float | None = 3.0,
     aggregate: str = "clip",
     estimator: EstimatorConfig = EstimatorConfig(),
+    env_batch: int = 1,
 ) -> Callable:
     """Jitted f(theta, scenes, keys, key=None) -> (mean loss, grad, info) over a batch
     (leading axis).
@@ -300,7 +300,7 @@ def make_value_and_grad(
     """
     if aggregate not in AGGREGATES:
         raise TuningError(f"aggregate must be one of {AGGREGATES}, got {aggregate!r}")
-    per_env = make_env_value_and_grad(loss_fn, estimator)
+    per_env = make_env_value_and_grad(loss_fn, estimator, env_batch)
 
     @jax.jit
     def f(theta, scenes, keys, key=None):
@@ -314,12 +314,15 @@ def make_value_and_grad(
     return f
 
 
-def make_value(loss_fn: Callable) -> Callable:
-    """Jitted f(theta, scenes, keys) -> (mean loss, info): the forward pass only."""
+def make_value(loss_fn: Callable, env_batch: int = 1) -> Callable:
+    """Jitted f(theta, scenes, keys) -> (mean loss, info): the forward pass only, env_batch
+    environments at a time (as `make_env_value_and_grad`)."""
 
     @jax.jit
     def f(theta, scenes, keys):
-        vals, (terms, failed) = jax.lax.map(lambda sk: loss_fn(theta, *sk), (scenes, keys))
+        vals, (terms, failed) = jax.lax.map(
+            lambda sk: loss_fn(theta, *sk), (scenes, keys), batch_size=env_batch
+        )
         ok = ~failed & jnp.isfinite(vals)
         loss = _batch_mean(jnp.where(ok, vals, 0.0), ok)
         return loss, {"loss": vals, "terms": terms, "ok": ok}

@@ -1,6 +1,7 @@
 """Held-out evaluation: candidate gains on unseen curvatures with the exact law.
 
     heldout(cfg, {"table1": p0, "tuned": p1}) -> {name: evaluate(...)}, paired(before, after)
+    heldout(cfg, ..., loop="reference")   the same in the C reference loop (transfer)
 
 Metrics per environment are `metrics.trajectory_metrics` (the batch evaluation's names,
 flattened: `motion_mae_x_mm`, `force_rmse_settled_n`, `impact_peak_n`, ...), the loss terms
@@ -9,6 +10,7 @@ flattened: `motion_mae_x_mm`, `force_rmse_settled_n`, `impact_peak_n`, ...), the
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from collections.abc import Callable, Sequence
 from typing import Any
@@ -18,8 +20,11 @@ import numpy as np
 
 from vaufic_jax import metrics, robot, rollout
 from vaufic_jax.controller import ControllerParams
+from vaufic_jax.policy import paper_policy
+from vaufic_jax.reference.loop import reference_rollout_like
 from vaufic_jax.tuning.config import TunerConfig
 from vaufic_jax.tuning.loss import LossConfig, loss_terms, weighted
+from vaufic_jax.tuning.params import TuningError
 from vaufic_jax.tuning.problem import eval_config, make_rollout_batch, scenes_from_seed
 
 
@@ -73,7 +78,39 @@ def evaluate(
     """Per-environment metrics (`metrics.trajectory_metrics`, flattened) and loss terms of
     `params` on `scenes` with a compiled `make_rollout_batch` (use `eval_config`: exact law),
     and their spread: {"per_env": [...], "summary": {metric: spread}}."""
-    traj = rollout_batch(params, scenes, keys)
+    return evaluate_trajectories(rollout_batch(params, scenes, keys), params, loss_cfg)
+
+
+def evaluate_reference(
+    params: ControllerParams,
+    scenes: rollout.Scene,
+    config: rollout.LoopConfig,
+    loss_cfg: LossConfig = LossConfig(),
+) -> dict[str, Any]:
+    """`evaluate` in the C reference loop (`reference.loop.reference_rollout_like`: Python
+    over C MuJoCo, float64, one environment at a time; vision "oracle" or "none")."""
+    model = robot.load_model()
+    policy = paper_policy()
+    n = jax.tree.leaves(scenes)[0].shape[0]
+    runs = [
+        reference_rollout_like(
+            params, jax.tree.map(lambda a, i=i: a[i], scenes), policy, model=model,
+            config=config, seed=i,
+        )
+        for i in range(n)
+    ]  # fmt: skip
+    fields = [f.name for f in dataclasses.fields(rollout.Trajectory) if f.name != "ledger"]
+    stacked = {k: np.stack([r[k] for r in runs]) for k in fields}
+    traj = rollout.Trajectory(  # float32, as the MJX loop records (metrics, loss in float32)
+        **{k: a.astype(np.float32) if a.dtype == np.float64 else a for k, a in stacked.items()}
+    )
+    return evaluate_trajectories(traj, params, loss_cfg)
+
+
+def evaluate_trajectories(
+    traj: rollout.Trajectory, params: ControllerParams, loss_cfg: LossConfig = LossConfig()
+) -> dict[str, Any]:
+    """`evaluate` of a batch of recorded trajectories (leading axis: environments)."""
     terms = jax.vmap(lambda t: loss_terms(t, params, loss_cfg))(traj)
     traj = jax.tree.map(np.asarray, traj)
     n = traj.failed.shape[0]
@@ -94,20 +131,37 @@ def heldout(
     *,
     vision: str | None = None,
     contact: str | None = None,
+    loop: str = "mjx",
 ) -> dict[str, Any]:
     """Each candidate on `cfg.n_heldout` held-out curvatures (seed `cfg.heldout_seed`) for
     `cfg.eval_duration_s` with the exact law, the scene's solver iterations and the contact
     model `contact` (None: `cfg.eval_contact`, whose None is the loop's default):
-    {name: evaluate(...)} plus the kinds, the contact model and the compile / run times."""
+    {name: evaluate(...)} plus the kinds, the loop, contact and vision and the compile / run
+    times. loop: "mjx" (the batched loop) or "reference" (the C reference loop; its vision is
+    "oracle" or "none", so `vision` must be one of them)."""
+    if loop not in ("mjx", "reference"):
+        raise TuningError(f"loop must be mjx or reference, got {loop!r}")
     scenes, keys, kinds = scenes_from_seed(cfg.heldout_seed, cfg.n_heldout)
-    model = rollout.put_model(robot.load_model())
     config = eval_config(cfg.eval_duration_s, vision or cfg.vision, contact or cfg.eval_contact)
+    if loop == "reference":
+        out: dict[str, Any] = {
+            "kinds": list(kinds), "loop": loop, "contact": config.contact,
+            "vision": config.vision, "compile_s": 0.0,
+        }  # fmt: skip
+        for name, params in candidates.items():
+            t1 = time.perf_counter()
+            out[name] = evaluate_reference(params, scenes, config, cfg.loss)
+            out[name]["wall_s"] = time.perf_counter() - t1
+        return out
+    model = rollout.put_model(robot.load_model())
     fn = make_rollout_batch(model, config)
     t0 = time.perf_counter()
     compiled = fn.lower(next(iter(candidates.values())), scenes, keys).compile()
-    out: dict[str, Any] = {
+    out = {
         "kinds": list(kinds),
+        "loop": loop,
         "contact": config.contact,
+        "vision": config.vision,
         "compile_s": time.perf_counter() - t0,
     }
     for name, params in candidates.items():
@@ -170,9 +224,7 @@ def compare(
     paired differences "tuned_minus_table1". kw: `heldout`'s options."""
     ho = heldout(cfg, {"table1": table1, "tuned": tuned}, **kw)
     return {
-        "kinds": ho["kinds"],
-        "contact": ho["contact"],
-        "compile_s": ho["compile_s"],
+        **{k: ho[k] for k in ("kinds", "loop", "contact", "vision", "compile_s")},
         **{
             k: {"summary": ho[k]["summary"], "per_env": ho[k]["per_env"], "wall_s": ho[k]["wall_s"]}
             for k in ("table1", "tuned")

@@ -34,11 +34,16 @@ Terms (per environment; `LossConfig` holds the weights):
                contact [N] (impact_peak_n; the recorded samples, every record_every steps)
 The first-contact time is read from the trajectory's contact mask (stop-gradient), so the
 windows move with the gains but are not differentiated through.
-Default weights make each term ~1 at a "bad but plausible" level: force 1 per N^2 (1 N RMS),
-motion 0.01 per mm^2 (10 mm RMS), path 0.01 per (mm/s)^2 (10 mm/s RMS; standing still costs
-64), alignment 0.1 per deg^2 (~3 deg), contact 10 (10 % of the time out of contact), tank 10
-per J^2 (0.3 J below the margin). force_settled, force_true_settled and impact weigh 0 by
-default (the issue-7 objective, unchanged); `--weights` turns them on.
+Default weights (issue 13's objective: settled force, motion and impact against Table I; the
+README's tuning section has the measurements that chose them): force_settled and
+force_true_settled 20 per N^2 (Table I's settled RMSE of ~0.14 N scores 0.4 each), motion 0.01
+per mm^2 (10 mm RMS), path 0.01 per (mm/s)^2 (10 mm/s RMS; standing still costs 64),
+alignment 0.1 per deg^2 (~3 deg), contact 10 (10 % of the time out of contact), tank 10 per
+J^2 (0.3 J below the margin), impact 0.02 per N (Table I's ~80 N scores 1.6: raising the
+force gains, which cuts the settled error, raises the impact, and this term prices it).
+`force` (the whole run, the first contact's transient included, which makes the loss ripple
+at the 1 % scale: docs/gradients.md) weighs 0; it was the force term of the first objective
+(force 1, no settled terms, no impact).
 """
 
 from __future__ import annotations
@@ -61,15 +66,15 @@ from vaufic_jax.tuning.params import Theta, TuningError, to_params
 class LossConfig:
     """Weights and constants of the training objective (module docstring: the terms)."""
 
-    force: float = 1.0  # per N^2
+    force: float = 0.0  # per N^2
     motion: float = 0.01  # per mm^2
     path: float = 0.01  # per (mm/s)^2
     alignment: float = 0.1  # per deg^2
     contact: float = 10.0  # per unit fraction of time out of contact
     tank: float = 10.0  # per J^2
-    force_settled: float = 0.0  # per N^2, observer, from settle_s after the first contact
-    force_true_settled: float = 0.0  # per N^2, true contact force, same window
-    impact: float = 0.0  # per N of the first-contact peak of the true normal force
+    force_settled: float = 20.0  # per N^2, observer, from settle_s after the first contact
+    force_true_settled: float = 20.0  # per N^2, true contact force, same window
+    impact: float = 0.02  # per N of the first-contact peak of the true normal force
     force_target: str = "rho_frc"  # "rho_frc" (the paper's metric) or "f_d"
     contact_force_n: float = 0.5  # f_min of the contact-loss sigmoid (= rollout.CONTACT_FORCE_N)
     contact_width_n: float = 0.5  # width of the sigmoid

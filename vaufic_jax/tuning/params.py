@@ -2,8 +2,8 @@
 
     theta (name -> log(value))  --to_params-->  ControllerParams (Table I elsewhere)
 
-`K_max_ee` (6,), `C_m`, `alpha`, `xi`, `gamma` by default; `K_p`, `K_i` (6,), `delta_c` on
-request. All are positive, so every tuner works on theta = log(value), clipped in log space
+`K_max_ee` (6,), `C_m`, `alpha`, `xi`, `gamma` (`DEFAULT_NAMES`) and `K_p`, `K_i` (6,),
+`delta_c` (`FORCE_NAMES`); the tuner takes both by default (`TunerConfig.names`). All are positive, so every tuner works on theta = log(value), clipped in log space
 to `BOUNDS` (physical ranges: translational stiffness 50-5000 N/m, z 1-500 N/m, rotational
 10-1000 N m/rad, ...). Outside a bound the clip's gradient is 0, so the gradient tuner
 projects theta back onto its box after every update, and CMA-ES samples in the unbounded
