@@ -40,7 +40,8 @@ class TunerConfig:
     sigma0: CMA-ES's initial step size in log space (0.2: ~20 % per parameter).
     env_batch: adam's environments taken together (vmapped) in the scan over the training
       batch (`gradients.make_env_value_and_grad`): 1 holds one environment's tape in memory;
-      the batch size runs the batch in one pass (the fastest where memory allows).
+      the default 4 (= n_train) runs the batch in one pass, ~2x faster on 2 CPU cores
+      (measured: README, "Tuning the gains").
     bound_penalty: CMA-ES candidates are scored at their projection onto the box (as every
       theta is, `to_params`) plus bound_penalty * |theta - project(theta)|^2 [per log-unit^2],
       so the search distribution does not drift where the loss is flat.
@@ -60,7 +61,7 @@ class TunerConfig:
     contact: str = "smooth"  # training rollouts' contact model (vaufic_jax.contact)
     eval_contact: str | None = None  # held-out evaluation's (None: the loop's default)
     checkpoint: bool = True
-    env_batch: int = 1
+    env_batch: int = 4
     truncate_s: float | None = None  # truncated backprop window [s] (None: full horizon)
     estimator: EstimatorConfig = EstimatorConfig()
     seed: int = 0
