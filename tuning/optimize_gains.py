@@ -90,8 +90,8 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
                     help="held-out evaluation's contact model (default: the loop's)")  # fmt: skip
     ap.add_argument("--no-checkpoint", action="store_true", help="no jax.checkpoint per step")
     ap.add_argument("--env-batch", type=int, default=d.env_batch,
-                    help="adam: environments vmapped together (1: least memory; n-train: "
-                    "one pass, fastest on a GPU)")  # fmt: skip
+                    help="adam: environments vmapped together (1: least memory; the default, "
+                    "= --n-train: one pass, ~2x faster on 2 CPU cores)")  # fmt: skip
     ap.add_argument("--truncate", type=float, default=d.truncate_s,
                     help="truncated backprop window, s (0: full horizon)")  # fmt: skip
     ap.add_argument("--no-force-gains", action="store_true",

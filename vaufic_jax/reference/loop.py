@@ -17,7 +17,7 @@ and it does each step the same way (module docstring of `rollout`):
     momentum observer                  with M_k, qd_k, qd_k+1 and the applied torque
 
 so the integration is the one MJX does (mjx.step's work after the controller), in float64.
-Vision: "oracle" is `vision.oracle`'s fitted plane under the ee (as the MJX loop's oracle
+Vision: "oracle" is `vision.oracle`'s segment normal under the ee (as the MJX loop's oracle
 mode: normal into the surface, l_s = 0), "none" keeps theta = l_s = 0. A frame is
 captured at k % period == 0 and released at capture + latency.
 

@@ -143,30 +143,30 @@ def heldout(
         raise TuningError(f"loop must be mjx or reference, got {loop!r}")
     scenes, keys, kinds = scenes_from_seed(cfg.heldout_seed, cfg.n_heldout)
     config = eval_config(cfg.eval_duration_s, vision or cfg.vision, contact or cfg.eval_contact)
-    if loop == "reference":
-        out: dict[str, Any] = {
-            "kinds": list(kinds), "loop": loop, "contact": config.contact,
-            "vision": config.vision, "compile_s": 0.0,
-        }  # fmt: skip
-        for name, params in candidates.items():
-            t1 = time.perf_counter()
-            out[name] = evaluate_reference(params, scenes, config, cfg.loss)
-            out[name]["wall_s"] = time.perf_counter() - t1
-        return out
-    model = rollout.put_model(robot.load_model())
-    fn = make_rollout_batch(model, config)
-    t0 = time.perf_counter()
-    compiled = fn.lower(next(iter(candidates.values())), scenes, keys).compile()
-    out = {
+    compile_s = 0.0
+    if loop == "reference":  # C MuJoCo, one environment at a time: nothing to compile
+
+        def run(params: ControllerParams) -> dict[str, Any]:
+            return evaluate_reference(params, scenes, config, cfg.loss)
+    else:
+        fn = make_rollout_batch(rollout.put_model(robot.load_model()), config)
+        t0 = time.perf_counter()
+        compiled = fn.lower(next(iter(candidates.values())), scenes, keys).compile()
+        compile_s = time.perf_counter() - t0
+
+        def run(params: ControllerParams) -> dict[str, Any]:
+            return evaluate(params, scenes, keys, compiled, cfg.loss)
+
+    out: dict[str, Any] = {
         "kinds": list(kinds),
         "loop": loop,
         "contact": config.contact,
         "vision": config.vision,
-        "compile_s": time.perf_counter() - t0,
+        "compile_s": compile_s,
     }
     for name, params in candidates.items():
         t1 = time.perf_counter()
-        out[name] = evaluate(params, scenes, keys, compiled, cfg.loss)
+        out[name] = run(params)
         out[name]["wall_s"] = time.perf_counter() - t1
     return out
 

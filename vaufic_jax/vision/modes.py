@@ -1,7 +1,7 @@
 """The loop's vision modes: one table entry each, validated once (`vision_mode`).
 
     "jax"       depth frames cast against the height field, JAX PCA pipeline (in the loop)
-    "oracle"    the plane the pipeline fits to the exact surface under the tool (`oracle`), no
+    "oracle"    the normal of the exact surface's segment under the tool (`oracle`), no
                 camera, l_s = 0 (in the loop; fast batched studies)
     "none"      no vision: theta = l_s = 0
     "external"  a host pipeline (Open3D, `rollout_host`) sets the held output between
@@ -62,7 +62,7 @@ def _capture_jax(m, d, surface, key, config, ids):
 VISION_MODES: dict[str, VisionMode] = {
     "jax": VisionMode("jax", "flange depth camera (JAX ray caster) + JAX PCA", _capture_jax),
     "oracle": VisionMode(
-        "oracle", "exact surface under the tool, fitted plane, l_s = 0", _capture_oracle
+        "oracle", "segment normal of the exact surface under the tool, l_s = 0", _capture_oracle
     ),
     "none": VisionMode("none", "no vision (theta = l_s = 0)", None),
     "external": VisionMode("external", "host pipeline (Open3D) beside the loop", None, True),

@@ -4,7 +4,8 @@ No camera, no ray casting, no noise, no occlusion: the exact surface's normals a
 grid around the tool, weighted by the pipeline's patch (`pipeline_jax.patch_weights`: within
 `patch_radius_m` of the tool axis, smooth edge), and averaged robustly in normal space: the
 patch's mean normal, then `ORACLE_N_IRLS` reweightings by 1 / (1 + (a / s)^4) of each
-normal's angle a to the current mean (s = `ORACLE_ANGLE_SCALE_RAD`). The output is that mean,
+normal's angle a to the current mean (s = `ORACLE_ANGLE_SCALE_RAD`; a^2 taken as the squared
+chord, see `oracle_normal_0`). The output is that mean,
 into the surface; l_s = 0.
 
 Why not the analytic normal at the point under the tool (docs/paper_readings.md, "The
@@ -15,7 +16,7 @@ the centre's to second order), but at a step's edge the point normal is the edge
 tilted up to 81 deg over a face 2-3 mm wide, and re-aligning the tool onto it drives the arm
 into a singularity. The face is a small minority of the patch, which the reweighting drops as
 region growing would: the oracle reports the plateaus' normal. (A plane fitted to the patch's
-points, as `robust_plane` does for the camera, is no oracle here: across an edge the two
+points, as the camera pipeline's PCA does, is no oracle here: across an edge the two
 plateaus lie at different heights, and the fit tilts 35-56 deg.)
 """
 
