@@ -38,7 +38,9 @@ case "$cmd" in
     # The package itself, laid out as installed (vaufic_jax.scenes lives in scenes/, so a
     # plain PYTHONPATH to the checkout misses it; pyproject's setuptools >= 68 may be absent).
     rm -rf "$site/vaufic_jax" && cp -r vaufic_jax "$site/" && cp -r scenes "$site/vaufic_jax/scenes"
-    PYTHONPATH="$site" python3 -c "import jax, mujoco, vaufic_jax.batch; print(jax.devices(), mujoco.__version__)"
+    # From /tmp: in the checkout, python -c would import its vaufic_jax (without scenes/).
+    (cd /tmp && PYTHONPATH="$site" python3 -c \
+      "import jax, mujoco, vaufic_jax.batch; print(jax.devices(), mujoco.__version__)")
     ;;
   batch10k)
     out="${2:?output folder}"
