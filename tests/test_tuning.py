@@ -384,6 +384,78 @@ def test_tune_resume_continues_optimizer_state(tmp_path: pathlib.Path):
         _fake_tune(tmp_path / "b", 8, resume=True, lr=0.2)
 
 
+def _cliff_loss(theta, scene, key):
+    """(C_m - 0.5)^2 whose rollout fails beyond C_m = 0.3 (a cliff before the minimum, as a
+    step curvature that the gains break)."""
+    val = (theta["C_m"] - 0.5) ** 2 + jnp.sum(theta["K_max_ee"] ** 2)
+    return val, ({t: val for t in tuning.LossConfig.TERMS}, theta["C_m"] > 0.3)
+
+
+def _cliff_tune(tmp_path, steps, resume=False, backtrack=2, lr=0.25):
+    cfg = tuning.TunerConfig(
+        names=("K_max_ee", "C_m"), steps=steps, n_train=2, learning_rate=lr, lr_decay=1.0,
+        backtrack=backtrack,
+    )  # fmt: skip
+    data = ((jnp.zeros(2), jnp.zeros(2)), jnp.zeros((2, 2), jnp.uint32))
+    vg = tuning.make_value_and_grad(_cliff_loss)
+    return tuning.tune(cfg, tmp_path, resume=resume, progress=False, value_and_grad=vg, data=data)
+
+
+def test_adam_backtracks_from_a_failing_step_and_stops(tmp_path: pathlib.Path):
+    """From theta = 0 (log space), adam steps of 0.25 towards the minimum at C_m = 0.5
+    cross the cliff; a failing point is rejected, the step from the last accepted point
+    halved, and after `backtrack` halvings in a row the run stops there."""
+    res = _cliff_tune(tmp_path / "a", steps=30)
+    h = res.history
+    acc = [e for e in h if e["accepted"]]
+    assert all(e["n_ok"] == 2 for e in acc)  # no accepted point fails a curvature
+    assert np.all(np.diff([e["loss"] for e in acc]) <= 0)  # accepted losses never rise
+    rejected = [e for e in h if not e["accepted"]]
+    assert rejected and all(e["n_ok"] < 2 or e["loss"] > 0 for e in rejected)
+    for prev, e in zip(h, h[1:], strict=False):  # a rejection halves the next try
+        if not prev["accepted"] or e["step_scale"] < 1.0:
+            assert e["step_scale"] in (prev["step_scale"] / 2, 1.0)
+    assert len(h) < 30 and [e["accepted"] for e in h[-3:]] == [False] * 3  # stopped
+    assert h[res.best_step]["accepted"] and res.best_step == acc[-1]["step"]
+    np.testing.assert_allclose(res.best_params.C_m, acc[-1]["params"]["C_m"], rtol=1e-6)
+    # Resume of a stopped run evaluates nothing more; a run cut short resumes identically.
+    again = _cliff_tune(tmp_path / "a", steps=30, resume=True)
+    assert len(again.history) == len(h)
+    _cliff_tune(tmp_path / "b", steps=len(h) - 2)
+    resumed = _cliff_tune(tmp_path / "b", steps=30, resume=True)
+    assert [e["loss"] for e in resumed.history] == pytest.approx([e["loss"] for e in h])
+    # Without backtracking every step is taken, into the failing region.
+    blind = _cliff_tune(tmp_path / "c", steps=8, backtrack=None)
+    assert all(e["accepted"] for e in blind.history)
+    assert any(e["n_ok"] < 2 for e in blind.history)
+
+
+def test_tuner_config_new_fields_validate_and_old_files_keep_their_meaning():
+    with pytest.raises(tuning.TuningError, match="lr_decay"):
+        tuning.TunerConfig(lr_decay=0.0).validate()
+    with pytest.raises(tuning.TuningError, match="backtrack"):
+        tuning.TunerConfig(backtrack=-1).validate()
+    old = tuning.TunerConfig().to_json()
+    for k in ("lr_decay", "backtrack", "stratify"):
+        del old[k]
+    cfg = tuning.TunerConfig.from_json(old)  # a run saved before they existed
+    assert (cfg.lr_decay, cfg.backtrack, cfg.stratify) == (1.0, None, False)
+
+
+def test_stratified_scenes_cover_every_kind_and_do_not_depend_on_n():
+    from vaufic_jax.scenes import KINDS
+
+    scenes, keys, kinds = tuning.scenes_from_seed(5, len(KINDS) + 1, stratify=True)
+    assert sorted(kinds[: len(KINDS)]) == sorted(KINDS) and kinds[-1] == kinds[0]
+    assert keys.shape == (len(KINDS) + 1, 2)
+    few, _, few_kinds = tuning.scenes_from_seed(5, 3, stratify=True)
+    assert few_kinds == kinds[:3]
+    for a, b in zip(jax.tree.leaves(few), jax.tree.leaves(scenes), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b)[:3])
+    _, _, other = tuning.scenes_from_seed(6, len(KINDS), stratify=True)
+    assert other != kinds[: len(KINDS)]  # the seed permutes the order
+
+
 THETA0 = tuning.from_params(controller.make_params(), tuning.DEFAULT_NAMES)  # Table I
 
 

@@ -60,7 +60,7 @@ from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 def _setup(n: int, duration_s: float, cfg: tuning.TunerConfig, checkpoint: bool = True):
     """n training scenes, their keys and kinds, Table I and the training loss of `cfg`."""
-    scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, n)
+    scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, n, stratify=cfg.stratify)
     base = controller.make_params()
     c = dataclasses.replace(cfg, duration_s=duration_s, checkpoint=checkpoint)
     loss = tuning.training_loss(c, base)
@@ -136,11 +136,14 @@ def measure_cost(n: int, duration_s: float, extra: list[str], contact: str, env_
 
 
 def _curve(history: list[dict], rollouts_per_entry: float) -> dict:
-    """Loss, best-so-far, cumulative rollouts and wall-clock of one run's history."""
+    """Loss, best-so-far, cumulative rollouts and wall-clock of one run's history; the best
+    so far counts only adam's accepted points (a rejected one may fail a curvature, whose
+    loss then leaves it out)."""
     loss = [h["loss"] for h in history]
+    valid = [h["loss"] if h.get("accepted", True) else np.inf for h in history]
     return {
         "loss": loss,
-        "best": np.fmin.accumulate(np.asarray(loss, float)).tolist(),
+        "best": np.fmin.accumulate(np.asarray(valid, float)).tolist(),
         "rollouts": [(k + 1) * rollouts_per_entry for k in range(len(loss))],
         "wall_s": np.cumsum([h["wall_s"] for h in history]).tolist(),
     }
@@ -152,53 +155,76 @@ def _reach(curve: dict, target: float) -> float | None:
     return hit[0] if hit else None
 
 
+def _adam_runs(a, cfg, name, loss, data, theta0, key0, t_fwd, seeds) -> tuple[list, dict]:
+    """adam with estimator `name` on the benchmark's batch: its runs (`seeds` of them; a
+    deterministic estimator runs once) and its cost (compile, gradient time, ratio to the
+    forward)."""
+    scenes, keys = data
+    est = tuning.EstimatorConfig(name=name, samples=a.samples, sigma=a.sigma).validate()
+    truncate = (a.truncate or None) if name == "truncated" else None
+    c = dataclasses.replace(cfg, estimator=est, truncate_s=truncate).validate()
+    if c.backprop_window_s != cfg.backprop_window_s:  # the truncated loop is another graph
+        loss = tuning.training_loss(c, controller.make_params())
+    t0 = time.perf_counter()
+    vg = (
+        tuning.make_value_and_grad(loss, c.clip_factor, c.aggregate, est, c.env_batch)
+        .lower(theta0, scenes, keys, key0)
+        .compile()
+    )
+    compile_s = time.perf_counter() - t0
+    t_grad = _timed(vg, theta0, scenes, keys, key0)[1]
+    ratio = t_grad / t_fwd
+    per_step = ratio * a.n_train
+    steps = max(1, int(a.budget // per_step))
+    print(f"adam/{name}: gradient {t_grad:.1f} s (ratio {ratio:.2f}), {steps} steps", flush=True)
+    runs = []
+    for seed in range(seeds):
+        if seed and name not in tuning.gradients.SAMPLED:
+            break
+        cs = dataclasses.replace(c, steps=steps, seed=seed)
+        res = tuning.tune(cs, a.out / f"adam_{name}_seed{seed}", value_and_grad=vg, data=data)
+        runs.append({"seed": seed, **_curve(res.history, per_step),
+                     "n_rejected": sum(not h["accepted"] for h in res.history),
+                     "params": tuning.params_json(res.best_params, cfg.names)})  # fmt: skip
+    cost = {"compile_s": compile_s, "value_and_grad_s": t_grad, "grad_over_forward_time": ratio,
+            "rollouts_per_gradient_step": per_step, "steps": steps}  # fmt: skip
+    return runs, cost
+
+
 def tuner_vs_cmaes(a: argparse.Namespace) -> dict:
-    """adam (gradients) and CMA-ES on the same training objective, curvatures, horizon and
-    rollout budget, `--seeds` seeds each (a deterministic gradient estimator runs once)."""
-    est = tuning.EstimatorConfig(name=a.estimator, samples=a.samples, sigma=a.sigma)
+    """adam (gradients, `--estimator` and each of `--also-estimators`) and CMA-ES on the
+    same training objective, curvatures, horizon and rollout budget, `--seeds` seeds each
+    (a deterministic gradient estimator runs once)."""
     cfg = tuning.TunerConfig(
         n_train=a.n_train, duration_s=a.duration, vision=a.vision, contact=a.contact,
-        estimator=est.validate(), env_batch=a.env_batch,
-        truncate_s=(a.truncate or None) if a.estimator == "truncated" else None,
+        env_batch=a.env_batch,
     ).validate()  # fmt: skip
-    scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, a.n_train)
+    scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, a.n_train, stratify=cfg.stratify)
     base = controller.make_params()
     loss = tuning.training_loss(cfg, base)
     theta0 = tuning.from_params(base, cfg.names)
     key0 = jax.random.PRNGKey(0)
     n_dims = tuning.flatten_theta(theta0)[0].size
     pop_size = cfg.population_size(n_dims) if not a.population else a.population
-    forward = loss  # truncation cuts only the backward pass
     t0 = time.perf_counter()
-    value = tuning.make_value(forward, cfg.env_batch).lower(theta0, scenes, keys).compile()
+    value = tuning.make_value(loss, cfg.env_batch).lower(theta0, scenes, keys).compile()
     t1 = time.perf_counter()
-    vg = (
-        tuning.make_value_and_grad(loss, cfg.clip_factor, cfg.aggregate, est, cfg.env_batch)
-        .lower(theta0, scenes, keys, key0)
-        .compile()
-    )
-    t2 = time.perf_counter()
     thetas = jax.tree.map(lambda v: jax.numpy.stack([v] * pop_size), theta0)
-    pop = tuning.make_population_value(forward).lower(thetas, scenes, keys).compile()
-    t3 = time.perf_counter()
+    pop = tuning.make_population_value(loss).lower(thetas, scenes, keys).compile()
+    t2 = time.perf_counter()
     t_fwd = min(_timed(value, theta0, scenes, keys)[1] for _ in range(2))
-    t_grad = _timed(vg, theta0, scenes, keys, key0)[1]
     t_pop = _timed(pop, thetas, scenes, keys)[1]
-    ratio = t_grad / t_fwd
-    print(f"forward {t_fwd:.1f} s ({a.n_train} envs, lax.map), gradient {t_grad:.1f} s "
-          f"(ratio {ratio:.2f}), CMA-ES generation {t_pop:.1f} s ({pop_size} x {a.n_train}, "
-          "vmap)", flush=True)  # fmt: skip
-    steps = max(1, int(a.budget // (ratio * a.n_train)))
+    print(f"forward {t_fwd:.1f} s ({a.n_train} envs), CMA-ES generation {t_pop:.1f} s "
+          f"({pop_size} x {a.n_train}, vmap)", flush=True)  # fmt: skip
     gens = max(1, int(a.budget // (pop_size * a.n_train)))
     data = (scenes, keys)
-    runs = {"adam": [], "cmaes": []}
-    for seed in range(a.seeds):  # a deterministic estimator runs once
-        if seed and a.estimator not in tuning.gradients.SAMPLED:
-            break
-        c = dataclasses.replace(cfg, steps=steps, seed=seed)
-        res = tuning.tune(c, a.out / f"adam_seed{seed}", value_and_grad=vg, data=data)
-        runs["adam"].append({"seed": seed, **_curve(res.history, ratio * a.n_train),
-                             "params": tuning.params_json(res.best_params, cfg.names)})  # fmt: skip
+    runs, costs = {}, {}
+    names = [a.estimator] + [e for e in a.also_estimators.split(",") if e and e != a.estimator]
+    for name in names:
+        key = "adam" if name == a.estimator else f"adam_{name}"
+        seeds = a.seeds if name == a.estimator else 1  # the others: one run each (seed 0)
+        runs[key], costs[key] = _adam_runs(a, cfg, name, loss, data, theta0, key0, t_fwd, seeds)
+    runs["cmaes"] = []
     for seed in range(a.seeds):
         c = dataclasses.replace(cfg, method="cmaes", steps=gens, seed=seed, population=pop_size)
         res = tuning.tune(c, a.out / f"cmaes_seed{seed}", population_value=pop, data=data)
@@ -209,12 +235,18 @@ def tuner_vs_cmaes(a: argparse.Namespace) -> dict:
     adam_reach = [x for x in reach["adam"] if x is not None]
     cma_reach = [x for x in reach["cmaes"] if x is not None]
     out = {
-        "config": cfg.to_json(), "kinds": list(kinds), "machine": report.machine(),
-        "budget_rollouts": a.budget, "adam_steps": steps, "cmaes_generations": gens,
-        "cmaes_population": pop_size,
-        "compile_s": {"forward": t1 - t0, "value_and_grad": t2 - t1, "population": t3 - t2},
-        "time_s": {"forward": t_fwd, "value_and_grad": t_grad, "population": t_pop},
-        "rollouts_per_gradient_step": ratio * a.n_train, "grad_over_forward_time": ratio,
+        "config": dataclasses.replace(cfg, estimator=tuning.EstimatorConfig(name=a.estimator))
+        .to_json(),
+        "estimators": names, "kinds": list(kinds), "machine": report.machine(),
+        "budget_rollouts": a.budget, "adam_steps": costs["adam"]["steps"],
+        "cmaes_generations": gens, "cmaes_population": pop_size,
+        "compile_s": {"forward": t1 - t0, "population": t2 - t1,
+                      **{k: v["compile_s"] for k, v in costs.items()}},
+        "time_s": {"forward": t_fwd, "population": t_pop,
+                   **{k: v["value_and_grad_s"] for k, v in costs.items()}},
+        "adam_cost": costs,
+        "rollouts_per_gradient_step": costs["adam"]["rollouts_per_gradient_step"],
+        "grad_over_forward_time": costs["adam"]["grad_over_forward_time"],
         "table1_loss": float(value(theta0, scenes, keys)[0]),
         "runs": runs,
         "cmaes_final_best_mean": cma_final,
@@ -369,6 +401,9 @@ def main() -> None:
     ap.add_argument("--seeds", type=int, default=3, help="runs per method")
     ap.add_argument("--estimator", default="first_order", choices=tuning.ESTIMATORS,
                     help="adam's gradient estimator in the comparison")  # fmt: skip
+    ap.add_argument("--also-estimators", default="",
+                    help="more adam runs, e.g. truncated,randomized_smoothing,alpha_order: "
+                    "loss per rollout of each estimator on the same budget (one seed each)")  # fmt: skip
     ap.add_argument("--vision", default=d.vision, choices=IN_LOOP_MODES)
     ap.add_argument("--contact", default=d.contact, choices=sorted(CONTACT_MODELS),
                     help="training rollouts' contact model")  # fmt: skip

@@ -52,6 +52,14 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap.add_argument("--train-seed", type=int, default=d.train_seed)
     ap.add_argument("--duration", type=float, default=d.duration_s, help="s per training rollout")
     ap.add_argument("--lr", type=float, default=d.learning_rate, help="adam, log space")
+    ap.add_argument("--lr-decay", type=float, default=d.lr_decay,
+                    help="adam: cosine decay to this fraction of --lr over 20 accepted steps "
+                    "(1: constant)")  # fmt: skip
+    ap.add_argument("--backtrack", type=int, default=d.backtrack,
+                    help="adam: halvings of a step that fails a curvature or raises the loss, "
+                    "then stop (-1: accept every step)")  # fmt: skip
+    ap.add_argument("--no-stratify", action="store_true",
+                    help="training and held-out kinds at random, not cycling through the kinds")  # fmt: skip
     ap.add_argument("--aggregate", default=d.aggregate, choices=tuning.AGGREGATES,
                     help="how per-curvature gradients combine")  # fmt: skip
     ap.add_argument("--clip-factor", type=float, default=d.clip_factor,
@@ -121,7 +129,9 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     )
     cfg = tuning.TunerConfig(
         names=names, method=a.method, steps=a.steps, n_train=a.n_train, train_seed=a.train_seed,
-        duration_s=a.duration, learning_rate=a.lr, aggregate=a.aggregate,
+        duration_s=a.duration, learning_rate=a.lr, lr_decay=a.lr_decay,
+        backtrack=None if a.backtrack < 0 else a.backtrack, stratify=not a.no_stratify,
+        aggregate=a.aggregate,
         clip_factor=a.clip_factor or None, estimator=est, seed=a.seed, population=a.population,
         sigma0=a.sigma0, temperature=a.temperature, vision=a.vision, contact=a.contact,
         eval_contact=a.eval_contact,

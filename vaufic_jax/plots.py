@@ -221,7 +221,8 @@ def plot_tuner_comparison(out: dict[str, Any], path: pathlib.Path) -> None:
     of each method (`tuning/benchmark_tuner.py`'s result)."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, x in zip(axes, ("rollouts", "wall_s"), strict=True):
-        for c, (method, runs) in zip(("C0", "C1"), out["runs"].items(), strict=True):
+        for i, (method, runs) in enumerate(out["runs"].items()):
+            c = "C1" if method == "cmaes" else f"C{(2 + i) if i else 0}"
             for j, r in enumerate(runs):
                 ax.plot(r[x], r["loss"], ".", color=c, ms=3, alpha=0.3)
                 label = f"{method} (best so far, {len(runs)} run(s))" if j == 0 else None

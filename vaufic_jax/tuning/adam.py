@@ -1,10 +1,26 @@
-"""The gradient tuner: adam in log space on the mean training loss, through the loop.
+"""The gradient tuner: adam in log space on the mean training loss, through the loop, with
+a decaying step and backtracking.
 
-Each step takes the batch gradient (`gradients.make_value_and_grad`), updates theta with
-adam and projects it back onto its box (`params.project`; the optimiser's state is not
-reset), then checkpoints. Since the loss jumps between steps through contact events
-(measured: one curvature's alignment term 5 -> 128 deg^2 from one step to the next), the
-result keeps the step of lowest loss (`TuneResult.best_params`).
+Each step takes the batch gradient (`gradients.make_value_and_grad`) at the current point,
+updates theta with adam and projects it back onto its box (`params.project`; the
+optimiser's state is not reset), then checkpoints. Two safeguards, both measured to matter
+on the default objective (README, "Tuning the gains"):
+
+- Step size: cosine decay from `learning_rate` to `lr_decay` x it over `lr_decay_steps`
+  accepted steps (`optax.cosine_decay_schedule`; lr_decay 1: constant). At a constant 0.1 the default
+  objective's loss stopped falling after 8 steps and rose again.
+- Backtracking: a point is accepted only if every training curvature's rollout succeeded
+  and the mean loss is no higher than at the last accepted point (the loss is evaluated at
+  theta itself, without noise, for every estimator). Otherwise the step from the accepted
+  point is halved and the new point evaluated, up to `backtrack` times; then the run stops
+  (no descent along adam's direction). backtrack None accepts every step (as before
+  2026-12-15). Without it, a step that makes one curvature fail
+  drops that curvature from the mean (a failed rollout has no gradient), so the loss seems
+  to fall while the gains break it (measured: one of 4 curvatures lost at step 6-12).
+
+Each evaluation, accepted or not, is a step of the history and costs its rollouts. The
+result keeps the evaluated step of lowest loss with every curvature ok
+(`TuneResult.best_params`): with backtracking, the last accepted one.
 """
 
 from __future__ import annotations
@@ -14,6 +30,7 @@ import time
 from collections.abc import Callable
 
 import jax
+import jax.numpy as jnp
 import numpy as np
 import optax
 
@@ -27,7 +44,25 @@ from vaufic_jax.tuning.problem import scenes_from_seed, train_config, train_mode
 
 
 def optimizer(cfg: TunerConfig) -> optax.GradientTransformation:
-    return optax.adam(cfg.learning_rate)
+    """adam with the step size of `cfg` (cosine decay over the first lr_decay_steps accepted
+    steps, then constant; not tied to `steps`, so a resumed run with more steps continues
+    the same path)."""
+    if cfg.lr_decay == 1.0:
+        return optax.adam(cfg.learning_rate)
+    lr = optax.cosine_decay_schedule(cfg.learning_rate, cfg.lr_decay_steps, alpha=cfg.lr_decay)
+    return optax.adam(lr)
+
+
+def _search_state(theta, opt_state, loss=np.inf) -> dict:
+    """What the backtracking carries between steps (checkpointed with adam's state): the
+    last accepted point and its loss, the adam step taken from it, the fraction of that
+    step being tried and the rejections in a row."""
+    zeros = jax.tree.map(jnp.zeros_like, theta)
+    return {
+        "opt": opt_state, "anchor": theta, "anchor_loss": jnp.asarray(loss, jnp.float32),
+        "delta": zeros, "scale": jnp.asarray(1.0, jnp.float32),
+        "rejections": jnp.asarray(0, jnp.int32),
+    }  # fmt: skip
 
 
 def training_loss(cfg: TunerConfig, base: controller.ControllerParams | None = None):
@@ -65,22 +100,31 @@ def tune_adam(
     cfg.validate()
     ckpt = pathlib.Path(out_dir) / "checkpoint"
     base = controller.make_params()
-    scenes, keys = data if data is not None else scenes_from_seed(cfg.train_seed, cfg.n_train)[:2]
+    scenes, keys = (
+        data
+        if data is not None
+        else scenes_from_seed(cfg.train_seed, cfg.n_train, stratify=cfg.stratify)[:2]
+    )
     if value_and_grad is None:
         value_and_grad = make_value_and_grad(
             training_loss(cfg, base), cfg.clip_factor, cfg.aggregate, cfg.estimator, cfg.env_batch
         )
     opt = optimizer(cfg)
     theta = from_params(base, cfg.names)
-    opt_state = opt.init(theta)
+    search = _search_state(theta, opt.init(theta))
     step0, history = 0, []
     if resume and (ckpt / "state.npz").exists():
-        step0, theta, opt_state, history = load_checkpoint(ckpt, cfg, opt_state)
+        step0, theta, search, history = load_checkpoint(ckpt, cfg, search)
 
     @jax.jit
     def update(theta, opt_state, grad):
         upd, opt_state = opt.update(grad, opt_state, theta)
-        return project(optax.apply_updates(theta, upd)), opt_state
+        new = project(optax.apply_updates(theta, upd))
+        return new, opt_state, jax.tree.map(lambda a, b: a - b, new, theta)
+
+    @jax.jit
+    def backtrack(anchor, delta, scale):
+        return project(jax.tree.map(lambda a, d: a + scale * d, anchor, delta))
 
     key = jax.random.PRNGKey(cfg.seed)
     t0 = time.perf_counter()
@@ -97,15 +141,25 @@ def tune_adam(
     n = len(keys)
     n_per_env = cfg.estimator.samples + 1 if cfg.estimator.name in SAMPLED else 1
     for step in range(step0, cfg.steps):
+        if cfg.backtrack is not None and int(search["rejections"]) > cfg.backtrack:
+            break  # stopped: no descent along the last direction
         t1 = time.perf_counter()
         loss, grad, info = compiled(theta, scenes, keys, jax.random.fold_in(key, step))
         loss = float(loss)
         wall = time.perf_counter() - t1
         ok = np.asarray(info["ok"])
+        first = not history
+        accepted = (
+            first
+            or cfg.backtrack is None
+            or (bool(np.all(ok)) and loss <= float(search["anchor_loss"]))
+        )
         history.append(
             {
                 "step": step,
                 "loss": loss,
+                "accepted": accepted,
+                "step_scale": float(search["scale"]),
                 "terms": {k: float(np.mean(np.asarray(v)[ok])) if np.any(ok) else None
                           for k, v in info["terms"].items()},
                 "n_ok": int(np.sum(ok)),
@@ -118,10 +172,20 @@ def tune_adam(
                 "wall_s": wall,
             }
         )  # fmt: skip
-        theta, opt_state = update(theta, opt_state, grad)
-        save_checkpoint(ckpt, cfg, step + 1, theta, opt_state, history, base)
+        if accepted:
+            new, opt_state, delta = update(theta, search["opt"], grad)
+            search = {**_search_state(theta, opt_state, loss), "delta": delta}
+            theta = new
+        else:
+            rejections = search["rejections"] + 1
+            scale = search["scale"] / 2
+            search = {**search, "scale": scale, "rejections": rejections}
+            theta = backtrack(search["anchor"], search["delta"], scale)
+            if int(rejections) > cfg.backtrack:  # (backtrack is not None here)
+                theta = search["anchor"]  # stop at the last accepted point
+        save_checkpoint(ckpt, cfg, step + 1, theta, search, history, base)
         if bar is not None:
-            bar.set_postfix(loss=f"{loss:.4g}", ok=history[-1]["n_ok"])
+            bar.set_postfix(loss=f"{loss:.4g}", ok=history[-1]["n_ok"], acc=int(accepted))
             bar.update(1)
     if bar is not None:
         bar.close()

@@ -95,7 +95,11 @@ def tune_cmaes(
     cfg.validate()
     ckpt = pathlib.Path(out_dir) / "checkpoint"
     base = controller.make_params()
-    scenes, keys = data if data is not None else scenes_from_seed(cfg.train_seed, cfg.n_train)[:2]
+    scenes, keys = (
+        data
+        if data is not None
+        else scenes_from_seed(cfg.train_seed, cfg.n_train, stratify=cfg.stratify)[:2]
+    )
     if population_value is None:
         population_value = make_population_value(training_loss(cfg, base))
     theta0 = from_params(base, cfg.names)

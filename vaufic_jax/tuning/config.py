@@ -31,17 +31,25 @@ class TunerConfig:
       the force PI's (`FORCE_NAMES`) by default: without K_p, K_i the settled force error
       cannot fall (measured: README, "Tuning the gains").
 
-    steps: adam updates, or CMA-ES generations (method="cmaes").
+    steps: adam steps (each an evaluation of the batch's loss and gradient, accepted or
+      not: `adam.py`), or CMA-ES generations (method="cmaes").
+    lr_decay: adam's step size decays (cosine) from learning_rate to lr_decay x it over
+      lr_decay_steps accepted steps, then stays (1: constant).
+    backtrack: adam halves a step that fails a curvature or raises the loss, up to this
+      many times, then stops (None: accept every step).
+    stratify: the training and held-out curvatures cycle through the surface kinds
+      (`problem.scenes_from_seed`), so n_heldout >= 11 holds every kind; False: kinds drawn
+      at random (as before 2026-12-15, when 8 held-out curvatures held no step).
     estimator: how adam's per-curvature gradients are estimated (gradients.py).
     truncate_s: the backward pass cut every truncate_s of simulated time (None: the full
       horizon; estimator "truncated" without it: gradients.DEFAULT_TRUNCATE_S).
     seed: the tuner's own randomness (CMA-ES samples, the sampled estimators' noise).
     population: CMA-ES candidates per generation (0: `default_population`).
     sigma0: CMA-ES's initial step size in log space (0.2: ~20 % per parameter).
-    env_batch: adam's environments taken together (vmapped) in the scan over the training
-      batch (`gradients.make_env_value_and_grad`): 1 holds one environment's tape in memory;
-      the default 4 (= n_train) runs the batch in one pass, ~2x faster on 2 CPU cores
-      (measured: README, "Tuning the gains").
+    env_batch: environments taken together (vmapped) in the scan over the training batch
+      (`gradients.make_env_value_and_grad`) and the held-out set: 1 holds one environment's
+      tape in memory; the default 11 (= n_train) runs the batch in one pass, ~2x faster on 2
+      CPU cores than one at a time (measured at 4: README, "Tuning the gains").
     bound_penalty: CMA-ES candidates are scored at their projection onto the box (as every
       theta is, `to_params`) plus bound_penalty * |theta - project(theta)|^2 [per log-unit^2],
       so the search distribution does not drift where the loss is flat.
@@ -50,10 +58,13 @@ class TunerConfig:
     names: tuple[str, ...] = DEFAULT_NAMES + FORCE_NAMES
     method: str = "adam"
     steps: int = 20
-    n_train: int = 4
+    n_train: int = 11  # one curvature of each surface kind (stratify)
     train_seed: int = 0
     duration_s: float = 12.0  # simulated s per training rollout (rho_align ramps over ~8 s)
     learning_rate: float = 0.1  # adam, in log space: ~10 % per step at most
+    lr_decay: float = 0.1
+    lr_decay_steps: int = 20
+    backtrack: int | None = 3
     aggregate: str = "mean"  # how per-env gradients combine (gradients.combine)
     clip_factor: float | None = 3.0  # aggregate="clip": x the batch median norm
     temperature: float = 0.05  # smooth-law width
@@ -61,7 +72,7 @@ class TunerConfig:
     contact: str = "smooth"  # training rollouts' contact model (vaufic_jax.contact)
     eval_contact: str | None = None  # held-out evaluation's (None: the loop's default)
     checkpoint: bool = True
-    env_batch: int = 4
+    env_batch: int = 11
     truncate_s: float | None = None  # truncated backprop window [s] (None: full horizon)
     estimator: EstimatorConfig = EstimatorConfig()
     seed: int = 0
@@ -69,7 +80,8 @@ class TunerConfig:
     sigma0: float = 0.2
     bound_penalty: float = 1.0
     loss: LossConfig = LossConfig()
-    n_heldout: int = 8
+    stratify: bool = True
+    n_heldout: int = 11
     heldout_seed: int = 1
     eval_duration_s: float = 20.0
 
@@ -93,6 +105,13 @@ class TunerConfig:
             raise TuningError(f"aggregate must be one of {AGGREGATES}, got {self.aggregate!r}")
         if self.clip_factor is not None and not self.clip_factor > 0:
             raise TuningError(f"clip_factor must be > 0 or None, got {self.clip_factor}")
+        if not 0 < self.lr_decay <= 1 or self.lr_decay_steps < 1:
+            raise TuningError(
+                f"lr_decay must be in (0, 1] and lr_decay_steps >= 1, got {self.lr_decay}, "
+                f"{self.lr_decay_steps}"
+            )
+        if self.backtrack is not None and self.backtrack < 0:
+            raise TuningError(f"backtrack must be >= 0 or None, got {self.backtrack}")
         if not (self.learning_rate > 0 and self.temperature > 0 and self.duration_s > 0):
             raise TuningError("learning_rate, temperature and duration_s must be > 0")
         if self.vision not in IN_LOOP_MODES:
@@ -124,6 +143,10 @@ class TunerConfig:
     @classmethod
     def from_json(cls, d: dict[str, Any]) -> TunerConfig:
         d = dict(d)
+        # Configurations saved before these fields existed ran without them.
+        d.setdefault("lr_decay", 1.0)
+        d.setdefault("backtrack", None)
+        d.setdefault("stratify", False)
         d["names"] = tuple(d["names"])
         d["loss"] = LossConfig.from_dict(d["loss"])
         if "estimator" in d:

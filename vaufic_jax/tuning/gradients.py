@@ -275,7 +275,8 @@ def make_env_value_and_grad(
     def f(theta, scenes, keys, key=None):
         key = jax.random.PRNGKey(0) if key is None else key
         est_keys = jax.vmap(lambda i: jax.random.fold_in(key, i))(jnp.arange(keys.shape[0]))
-        return jax.lax.map(lambda a: one(theta, *a), (scenes, keys, est_keys), batch_size=env_batch)
+        batch = min(env_batch, keys.shape[0])
+        return jax.lax.map(lambda a: one(theta, *a), (scenes, keys, est_keys), batch_size=batch)
 
     return f
 
@@ -321,7 +322,7 @@ def make_value(loss_fn: Callable, env_batch: int = 1) -> Callable:
     @jax.jit
     def f(theta, scenes, keys):
         vals, (terms, failed) = jax.lax.map(
-            lambda sk: loss_fn(theta, *sk), (scenes, keys), batch_size=env_batch
+            lambda sk: loss_fn(theta, *sk), (scenes, keys), batch_size=min(env_batch, len(keys))
         )
         ok = ~failed & jnp.isfinite(vals)
         loss = _batch_mean(jnp.where(ok, vals, 0.0), ok)

@@ -133,7 +133,8 @@ def heldout(
     contact: str | None = None,
     loop: str = "mjx",
 ) -> dict[str, Any]:
-    """Each candidate on `cfg.n_heldout` held-out curvatures (seed `cfg.heldout_seed`) for
+    """Each candidate on `cfg.n_heldout` held-out curvatures (seed `cfg.heldout_seed`,
+    `cfg.stratify`; `cfg.env_batch` vmapped at a time) for
     `cfg.eval_duration_s` with the exact law, the scene's solver iterations and the contact
     model `contact` (None: `cfg.eval_contact`, whose None is the loop's default):
     {name: evaluate(...)} plus the kinds, the loop, contact and vision and the compile / run
@@ -141,7 +142,7 @@ def heldout(
     "oracle" or "none", so `vision` must be one of them)."""
     if loop not in ("mjx", "reference"):
         raise TuningError(f"loop must be mjx or reference, got {loop!r}")
-    scenes, keys, kinds = scenes_from_seed(cfg.heldout_seed, cfg.n_heldout)
+    scenes, keys, kinds = scenes_from_seed(cfg.heldout_seed, cfg.n_heldout, stratify=cfg.stratify)
     config = eval_config(cfg.eval_duration_s, vision or cfg.vision, contact or cfg.eval_contact)
     compile_s = 0.0
     if loop == "reference":  # C MuJoCo, one environment at a time: nothing to compile
@@ -149,7 +150,9 @@ def heldout(
         def run(params: ControllerParams) -> dict[str, Any]:
             return evaluate_reference(params, scenes, config, cfg.loss)
     else:
-        fn = make_rollout_batch(rollout.put_model(robot.load_model()), config)
+        fn = make_rollout_batch(
+            rollout.put_model(robot.load_model()), config, env_batch=cfg.env_batch
+        )
         t0 = time.perf_counter()
         compiled = fn.lower(next(iter(candidates.values())), scenes, keys).compile()
         compile_s = time.perf_counter() - t0

@@ -18,8 +18,8 @@
   contact transient, the ramp and 4 s of wiping at full stiffness.
 - Memory: `LoopConfig(checkpoint=True)`, a `jax.checkpoint` around every 1 kHz step, so
   reverse mode stores one loop carry per step and recomputes the step's intermediates.
-- Batch: the gradient and the held-out evaluation map environments with `lax.map` (one
-  reverse-mode tape at a time); CMA-ES's population vmaps (forward only), which the loop
+- Batch: the gradient and the held-out evaluation map environments with `lax.map`,
+  `TunerConfig.env_batch` of them vmapped at a time; CMA-ES's population vmaps (forward only), which the loop
   allows: it keeps its step index unbatched, so the vision capture's `lax.cond` stays a
   branch under vmap.
 - Vision: "jax" (depth frames cast against the height field and the JAX PCA pipeline) by
@@ -34,37 +34,78 @@ from typing import Any
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from vaufic_jax import experiment, robot, rollout
 from vaufic_jax.controller import ControllerOptions, Smoothing
 from vaufic_jax.policy import paper_policy
-from vaufic_jax.scenes import sample_surfaces, unstack
+from vaufic_jax.scenes import KINDS, sample_surfaces, unstack
 from vaufic_jax.tuning.params import TuningError
 
 
 def scenes_from_seed(
-    seed: int, n: int, start: experiment.StartPose | None = None
+    seed: int, n: int, start: experiment.StartPose | None = None, stratify: bool = False
 ) -> tuple[rollout.Scene, jax.Array, tuple[str, ...]]:
-    """n scenes on sampled curvatures (`sample_surfaces(PRNGKey(seed))`, the first n whose
-    start pose is reachable), stacked; their noise keys (n, 2); their kinds."""
+    """n scenes on sampled curvatures whose start pose is reachable, stacked; their noise
+    keys (n, 2); their kinds.
+
+    stratify False: the first n reachable of `sample_surfaces(PRNGKey(seed))` (kinds at
+    random). stratify True: scene i is of kind order[i % len(KINDS)], order a permutation
+    of `KINDS` drawn from seed, its surface `sample_surfaces(fold_in(PRNGKey(seed), i),
+    kinds=(kind,))` (redrawn with the next fold while unreachable): every kind once before
+    any twice, and scene i does not depend on n."""
     if n < 1:
         raise TuningError(f"need at least one scene, got n={n}")
     start = experiment.StartPose() if start is None else start
-    surfs, kinds = sample_surfaces(jax.random.PRNGKey(seed), 3 * n + 4, return_kinds=True)
-    scenes, names = [], []
-    for s, kind in zip(unstack(surfs), kinds, strict=True):
-        try:
-            scenes.append(experiment.make_scene(experiment.model_for(s), s, start))
-        except robot.UnreachableError:
-            continue
-        names.append(kind)
-        if len(scenes) == n:
-            break
-    if len(scenes) < n:
-        raise TuningError(f"only {len(scenes)} of {3 * n + 4} sampled surfaces are reachable")
+    if stratify:
+        scenes, names = _stratified(seed, n, start)
+    else:
+        scenes, names = _first_reachable(seed, n, start)
     batch = jax.tree.map(lambda *a: jnp.stack(a), *scenes)
     keys = jax.random.split(jax.random.PRNGKey(seed + 10_000), n)
     return batch, keys, tuple(names)
+
+
+def _scene_or_none(surf, start: experiment.StartPose) -> rollout.Scene | None:
+    try:
+        return experiment.make_scene(experiment.model_for(surf), surf, start)
+    except robot.UnreachableError:
+        return None
+
+
+def _first_reachable(seed: int, n: int, start: experiment.StartPose):
+    surfs, kinds = sample_surfaces(jax.random.PRNGKey(seed), 3 * n + 4, return_kinds=True)
+    scenes, names = [], []
+    for s, kind in zip(unstack(surfs), kinds, strict=True):
+        if (scene := _scene_or_none(s, start)) is not None:
+            scenes.append(scene)
+            names.append(kind)
+        if len(scenes) == n:
+            return scenes, names
+    raise TuningError(f"only {len(scenes)} of {3 * n + 4} sampled surfaces are reachable")
+
+
+STRATIFIED_ATTEMPTS = 8  # draws per scene of a stratified set before giving up
+
+
+def _stratified(seed: int, n: int, start: experiment.StartPose):
+    order = np.random.default_rng(seed).permutation(len(KINDS))
+    root = jax.random.PRNGKey(seed)
+    scenes, names = [], []
+    for i in range(n):
+        kind = KINDS[order[i % len(KINDS)]]
+        for attempt in range(STRATIFIED_ATTEMPTS):
+            key = jax.random.fold_in(root, i + attempt * 100_003)
+            surf = sample_surfaces(key, 1, kinds=(kind,))
+            if (scene := _scene_or_none(unstack(surf)[0], start)) is not None:
+                break
+        else:
+            raise TuningError(
+                f"scene {i} ({kind}): no reachable surface in {STRATIFIED_ATTEMPTS} draws"
+            )
+        scenes.append(scene)
+        names.append(kind)
+    return scenes, names
 
 
 def train_config(
@@ -103,8 +144,11 @@ def eval_config(
     return (config if contact is None else config.replace(contact=contact)).validate()
 
 
-def make_rollout_batch(model: Any, config: rollout.LoopConfig, policy=None) -> Callable:
-    """Jitted f(params, scenes, keys) -> batched Trajectory (lax.map over environments)."""
+def make_rollout_batch(
+    model: Any, config: rollout.LoopConfig, policy=None, env_batch: int = 1
+) -> Callable:
+    """Jitted f(params, scenes, keys) -> batched Trajectory (lax.map over environments,
+    env_batch of them vmapped at a time)."""
     policy = paper_policy() if policy is None else policy
 
     @jax.jit
@@ -112,6 +156,7 @@ def make_rollout_batch(model: Any, config: rollout.LoopConfig, policy=None) -> C
         return jax.lax.map(
             lambda sk: rollout.rollout(params, sk[0], policy, sk[1], model=model, config=config),
             (scenes, keys),
+            batch_size=min(env_batch, keys.shape[0]),
         )
 
     return f
