@@ -10,6 +10,7 @@ the float64 gradient.
 """
 
 import dataclasses
+import itertools
 import json
 import math
 import pathlib
@@ -235,6 +236,55 @@ def test_settled_loss_terms_agree_with_the_batch_metrics():
     np.testing.assert_allclose(m["impact_peak_n"], terms["impact"], rtol=1e-6)
 
 
+def test_relative_terms_scale_each_curvature_by_table1():
+    rng = np.random.default_rng(SEED)
+    tr = _synthetic_traj(rng, n=80)
+    terms = tuning.loss_terms(tr, controller.make_params(), tuning.LossConfig())
+    rel = tuning.relative_terms(terms, terms)
+    for t, v in rel.items():  # 1 where Table I's term is above its floor, else term / floor
+        floor = tuning.RELATIVE_FLOORS.get(t)
+        if floor is None:
+            assert v == terms[t]
+        else:
+            np.testing.assert_allclose(v, terms[t] / max(float(terms[t]), floor), rtol=1e-6)
+    half = {t: v / 2 for t, v in terms.items()}
+    assert float(tuning.relative_terms(half, terms)["motion"]) == pytest.approx(0.5)
+    preset = tuning.LossConfig.relative_preset()
+    assert preset.relative and tuning.weighted(rel, preset) == pytest.approx(
+        sum(getattr(preset, t) for t in tuning.RELATIVE_FLOORS if float(terms[t]) > 0)
+        + sum(getattr(preset, t) * float(terms[t]) for t in ("contact", "tank")),
+        rel=1e-5,
+    )
+    assert tuning.LossConfig().with_overrides("relative=1").relative
+    assert not tuning.LossConfig().with_overrides("relative=false").relative
+    with pytest.raises(tuning.TuningError, match="boolean"):
+        tuning.LossConfig().with_overrides("relative=maybe")
+
+
+def test_relative_loss_reads_its_reference_from_the_scene():
+    """make_loss_fn's relative form takes (scene, Table I's terms) and divides by them; the
+    reported terms stay absolute."""
+    calls = {}
+
+    def fake_rollout(params, scene, policy, key, model, config):
+        calls["scene"] = scene
+        return _synthetic_traj(np.random.default_rng(SEED), n=80)
+
+    base = controller.make_params()
+    theta = tuning.from_params(base, ("C_m",))
+    absolute = tuning.make_loss_fn(None, None, tuning.LossConfig(), base, rollout_fn=fake_rollout)
+    _, (terms, _) = absolute(theta, "scene", None)
+    cfg = tuning.LossConfig.relative_preset()
+    rel = tuning.make_loss_fn(None, None, cfg, base, rollout_fn=fake_rollout)
+    twice = {t: 2 * v for t, v in terms.items()}
+    val, (terms2, _) = rel(theta, ("scene", twice), None)
+    assert calls["scene"] == "scene"
+    for t in terms:
+        np.testing.assert_allclose(terms2[t], terms[t], rtol=1e-6)
+    expected = tuning.weighted(tuning.relative_terms(terms, twice), cfg)
+    np.testing.assert_allclose(val, expected, rtol=1e-6)
+
+
 def test_goals_compare_means_against_table1():
     def ev(**means):
         return {"summary": {k: {"mean": v} for k, v in means.items()}}
@@ -410,9 +460,12 @@ def test_adam_backtracks_from_a_failing_step_and_stops(tmp_path: pathlib.Path):
     acc = [e for e in h if e["accepted"]]
     assert all(e["n_ok"] == 2 for e in acc)  # no accepted point fails a curvature
     assert np.all(np.diff([e["loss"] for e in acc]) <= 0)  # accepted losses never rise
-    rejected = [e for e in h if not e["accepted"]]
-    assert rejected and all(e["n_ok"] < 2 or e["loss"] > 0 for e in rejected)
-    for prev, e in zip(h, h[1:], strict=False):  # a rejection halves the next try
+    anchor_loss = h[0]["loss"]
+    for e in h[1:]:  # rejected: a failed curvature or a loss above the last accepted point
+        assert e["accepted"] == (e["n_ok"] == 2 and e["loss"] <= anchor_loss)
+        anchor_loss = e["loss"] if e["accepted"] else anchor_loss
+    assert any(not e["accepted"] and e["n_ok"] < 2 for e in h)  # the cliff was hit
+    for prev, e in itertools.pairwise(h):  # a rejection halves the next try
         if not prev["accepted"] or e["step_scale"] < 1.0:
             assert e["step_scale"] in (prev["step_scale"] / 2, 1.0)
     assert len(h) < 30 and [e["accepted"] for e in h[-3:]] == [False] * 3  # stopped

@@ -64,6 +64,7 @@ def _setup(n: int, duration_s: float, cfg: tuning.TunerConfig, checkpoint: bool 
     base = controller.make_params()
     c = dataclasses.replace(cfg, duration_s=duration_s, checkpoint=checkpoint)
     loss = tuning.training_loss(c, base)
+    scenes = tuning.with_reference(c, scenes, keys, base)
     return scenes, keys, kinds, base, loss
 
 
@@ -202,6 +203,7 @@ def tuner_vs_cmaes(a: argparse.Namespace) -> dict:
     scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, a.n_train, stratify=cfg.stratify)
     base = controller.make_params()
     loss = tuning.training_loss(cfg, base)
+    scenes = tuning.with_reference(cfg, scenes, keys, base)
     theta0 = tuning.from_params(base, cfg.names)
     key0 = jax.random.PRNGKey(0)
     n_dims = tuning.flatten_theta(theta0)[0].size

@@ -106,6 +106,10 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
                     help="tune K_max, C_m, alpha, xi, gamma only (not K_p, K_i, delta_c)")  # fmt: skip
     ap.add_argument("--loss-config", type=pathlib.Path, help="JSON of LossConfig fields")
     ap.add_argument("--weights", default="", help='e.g. "force=1,motion=0.02,contact=5"')
+    ap.add_argument("--absolute", action="store_true",
+                    help="the absolute objective (LossConfig(): weights per unit of each term) "
+                    "instead of the relative one (LossConfig.relative_preset: each curvature's "
+                    "terms over Table I's); --weights on top of either")  # fmt: skip
     ap.add_argument("--transfer-contact", nargs="*", default=[], choices=sorted(CONTACT_MODELS),
                     help="also evaluate the held-out set under these contact models")  # fmt: skip
     ap.add_argument("--transfer-reference", nargs="*", default=[], choices=sorted(CONTACT_MODELS),
@@ -119,7 +123,7 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     if "--quick" in (sys.argv[1:] if argv is None else argv):
         ap.set_defaults(**QUICK)  # explicit flags still win
     a = ap.parse_args(argv)
-    loss = tuning.LossConfig()
+    loss = tuning.LossConfig() if a.absolute else tuning.LossConfig.relative_preset()
     if a.loss_config:
         loss = tuning.LossConfig.from_dict(json.loads(a.loss_config.read_text()))
     loss = loss.with_overrides(a.weights)

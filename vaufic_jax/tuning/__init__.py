@@ -19,7 +19,7 @@ Modules (one job each; this package only re-exports):
 Figures of a run are in `vaufic_jax.plots` (`plot_loss`, `plot_heldout`).
 """
 
-from vaufic_jax.tuning.adam import training_loss, tune_adam
+from vaufic_jax.tuning.adam import training_data, training_loss, tune_adam, with_reference
 from vaufic_jax.tuning.checkpoint import load_checkpoint, save_checkpoint
 from vaufic_jax.tuning.cmaes import make_population_value, tune_cmaes
 from vaufic_jax.tuning.config import METHODS, TunerConfig, TuneResult, default_population
@@ -49,7 +49,14 @@ from vaufic_jax.tuning.heldout import (
     paired,
     spread,
 )
-from vaufic_jax.tuning.loss import LossConfig, loss_terms, make_loss_fn, weighted
+from vaufic_jax.tuning.loss import (
+    RELATIVE_FLOORS,
+    LossConfig,
+    loss_terms,
+    make_loss_fn,
+    relative_terms,
+    weighted,
+)
 from vaufic_jax.tuning.params import (
     BOUNDS,
     DEFAULT_NAMES,
@@ -84,6 +91,7 @@ __all__ = [
     "GOALS",
     "METHODS",
     "NO_LOWER",
+    "RELATIVE_FLOORS",
     "Estimate",
     "EstimatorConfig",
     "LossConfig",
@@ -118,16 +126,19 @@ __all__ = [
     "params_json",
     "project",
     "randomized_smoothing",
+    "relative_terms",
     "save_checkpoint",
     "scenes_from_seed",
     "spread",
     "to_params",
     "train_config",
     "train_model",
+    "training_data",
     "training_loss",
     "tune",
     "tune_adam",
     "tune_cmaes",
     "weighted",
+    "with_reference",
     "zeroth_order",
 ]

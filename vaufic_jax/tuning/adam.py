@@ -25,9 +25,11 @@ result keeps the evaluated step of lowest loss with every curvature ok
 
 from __future__ import annotations
 
+import dataclasses
 import pathlib
 import time
 from collections.abc import Callable
+from typing import Any
 
 import jax
 import jax.numpy as jnp
@@ -37,9 +39,9 @@ import optax
 from vaufic_jax import controller, rollout
 from vaufic_jax.tuning.checkpoint import load_checkpoint, save_checkpoint
 from vaufic_jax.tuning.config import TunerConfig, TuneResult
-from vaufic_jax.tuning.gradients import SAMPLED, make_value_and_grad
+from vaufic_jax.tuning.gradients import SAMPLED, make_value, make_value_and_grad
 from vaufic_jax.tuning.loss import make_loss_fn
-from vaufic_jax.tuning.params import from_params, params_json, project, to_params
+from vaufic_jax.tuning.params import TuningError, from_params, params_json, project, to_params
 from vaufic_jax.tuning.problem import scenes_from_seed, train_config, train_model
 
 
@@ -75,6 +77,32 @@ def training_loss(cfg: TunerConfig, base: controller.ControllerParams | None = N
     return make_loss_fn(train_model(), config, cfg.loss, base)
 
 
+def training_data(
+    cfg: TunerConfig, base: controller.ControllerParams | None = None
+) -> tuple[Any, jax.Array]:
+    """(scenes, keys) of cfg's training set (`scenes_from_seed`), the scenes paired with
+    Table I's terms on them where the loss is relative (`with_reference`)."""
+    scenes, keys = scenes_from_seed(cfg.train_seed, cfg.n_train, stratify=cfg.stratify)[:2]
+    return with_reference(cfg, scenes, keys, base), keys
+
+
+def with_reference(
+    cfg: TunerConfig, scenes: Any, keys: jax.Array, base: controller.ControllerParams | None = None
+) -> Any:
+    """scenes, or (scenes, Table I's absolute terms on them under cfg's training loop) for
+    the relative loss (`loss.relative_terms`): one forward pass of the batch."""
+    if not cfg.loss.relative:
+        return scenes
+    base = controller.make_params() if base is None else base
+    absolute = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, relative=False))
+    value = make_value(training_loss(absolute, base), cfg.env_batch)
+    _, info = value(from_params(base, cfg.names), scenes, keys)
+    if not bool(np.all(np.asarray(info["ok"]))):
+        bad = np.flatnonzero(~np.asarray(info["ok"])).tolist()
+        raise TuningError(f"Table I fails on training curvatures {bad}: no reference to scale by")
+    return scenes, info["terms"]
+
+
 def best_entry(history: list[dict], n_envs: int) -> dict | None:
     """The history entry of lowest loss among those where every environment was ok."""
     ok = [h for h in history if np.isfinite(h["loss"]) and h["n_ok"] == n_envs]
@@ -100,11 +128,7 @@ def tune_adam(
     cfg.validate()
     ckpt = pathlib.Path(out_dir) / "checkpoint"
     base = controller.make_params()
-    scenes, keys = (
-        data
-        if data is not None
-        else scenes_from_seed(cfg.train_seed, cfg.n_train, stratify=cfg.stratify)[:2]
-    )
+    scenes, keys = data if data is not None else training_data(cfg, base)
     if value_and_grad is None:
         value_and_grad = make_value_and_grad(
             training_loss(cfg, base), cfg.clip_factor, cfg.aggregate, cfg.estimator, cfg.env_batch

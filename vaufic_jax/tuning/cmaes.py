@@ -27,11 +27,10 @@ import jax.numpy as jnp
 import numpy as np
 
 from vaufic_jax import controller, rollout
-from vaufic_jax.tuning.adam import best_entry, training_loss
+from vaufic_jax.tuning.adam import best_entry, training_data, training_loss
 from vaufic_jax.tuning.checkpoint import load_checkpoint, save_checkpoint
 from vaufic_jax.tuning.config import TunerConfig, TuneResult
 from vaufic_jax.tuning.params import Theta, from_params, params_json, project, to_params
-from vaufic_jax.tuning.problem import scenes_from_seed
 
 
 def make_population_value(loss_fn: Callable) -> Callable:
@@ -95,11 +94,7 @@ def tune_cmaes(
     cfg.validate()
     ckpt = pathlib.Path(out_dir) / "checkpoint"
     base = controller.make_params()
-    scenes, keys = (
-        data
-        if data is not None
-        else scenes_from_seed(cfg.train_seed, cfg.n_train, stratify=cfg.stratify)[:2]
-    )
+    scenes, keys = data if data is not None else training_data(cfg, base)
     if population_value is None:
         population_value = make_population_value(training_loss(cfg, base))
     theta0 = from_params(base, cfg.names)

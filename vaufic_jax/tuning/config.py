@@ -60,7 +60,7 @@ class TunerConfig:
     steps: int = 20
     n_train: int = 11  # one curvature of each surface kind (stratify)
     train_seed: int = 0
-    duration_s: float = 12.0  # simulated s per training rollout (rho_align ramps over ~8 s)
+    duration_s: float = 20.0  # simulated s per training rollout: the evaluation's (problem.py)
     learning_rate: float = 0.1  # adam, in log space: ~10 % per step at most
     lr_decay: float = 0.1
     lr_decay_steps: int = 20
@@ -79,7 +79,7 @@ class TunerConfig:
     population: int = 0
     sigma0: float = 0.2
     bound_penalty: float = 1.0
-    loss: LossConfig = LossConfig()
+    loss: LossConfig = LossConfig.relative_preset()  # each curvature against Table I
     stratify: bool = True
     n_heldout: int = 11
     heldout_seed: int = 1

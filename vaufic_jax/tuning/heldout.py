@@ -23,7 +23,7 @@ from vaufic_jax.controller import ControllerParams
 from vaufic_jax.policy import paper_policy
 from vaufic_jax.reference.loop import reference_rollout_like
 from vaufic_jax.tuning.config import TunerConfig
-from vaufic_jax.tuning.loss import LossConfig, loss_terms, weighted
+from vaufic_jax.tuning.loss import LossConfig, loss_terms, relative_terms, weighted
 from vaufic_jax.tuning.params import TuningError
 from vaufic_jax.tuning.problem import eval_config, make_rollout_batch, scenes_from_seed
 
@@ -139,7 +139,9 @@ def heldout(
     model `contact` (None: `cfg.eval_contact`, whose None is the loop's default):
     {name: evaluate(...)} plus the kinds, the loop, contact and vision and the compile / run
     times. loop: "mjx" (the batched loop) or "reference" (the C reference loop; its vision is
-    "oracle" or "none", so `vision` must be one of them)."""
+    "oracle" or "none", so `vision` must be one of them). With a relative loss, each
+    candidate's "loss" is relative to the "table1" candidate's terms, curvature by
+    curvature."""
     if loop not in ("mjx", "reference"):
         raise TuningError(f"loop must be mjx or reference, got {loop!r}")
     scenes, keys, kinds = scenes_from_seed(cfg.heldout_seed, cfg.n_heldout, stratify=cfg.stratify)
@@ -171,7 +173,20 @@ def heldout(
         t1 = time.perf_counter()
         out[name] = run(params)
         out[name]["wall_s"] = time.perf_counter() - t1
+    if cfg.loss.relative and "table1" in candidates:
+        for name in candidates:
+            _relative_loss(out[name], out["table1"], cfg.loss)
     return out
+
+
+def _relative_loss(ev: dict[str, Any], table1: dict[str, Any], loss_cfg: LossConfig) -> None:
+    """Each environment's "loss" of `evaluate` output ev in the relative form, against
+    Table I's terms on the same environment (the relative objective's held-out loss)."""
+    for e, r in zip(ev["per_env"], table1["per_env"], strict=True):
+        terms = {t: e[f"loss_{t}"] for t in LossConfig.TERMS}
+        ref = {t: r[f"loss_{t}"] for t in LossConfig.TERMS}
+        e["loss"] = float(weighted(relative_terms(terms, ref), loss_cfg))
+    ev["summary"]["loss"] = spread([e["loss"] for e in ev["per_env"]])
 
 
 def paired(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:

@@ -34,8 +34,8 @@ Terms (per environment; `LossConfig` holds the weights):
                contact [N] (impact_peak_n; the recorded samples, every record_every steps)
 The first-contact time is read from the trajectory's contact mask (stop-gradient), so the
 windows move with the gains but are not differentiated through.
-Default weights (issue 13's objective: settled force, motion and impact against Table I; the
-README's tuning section has the measurements that chose them): force_settled and
+Weights of the absolute form, `LossConfig()` (the tuner's default until 2026-12-15; the
+tuner now uses `LossConfig.relative_preset()`, below; measurements in docs/tuning.md): force_settled and
 force_true_settled 20 per N^2 (Table I's settled RMSE of ~0.14 N scores 0.4 each), motion 0.01
 per mm^2 (10 mm RMS), path 0.01 per (mm/s)^2 (10 mm/s RMS; standing still costs 64),
 alignment 0.1 per deg^2 (~3 deg), contact 10 (10 % of the time out of contact), tank 10 per
@@ -44,6 +44,14 @@ force gains, which cuts the settled error, raises the impact, and this term pric
 `force` (the whole run, the first contact's transient included, which makes the loss ripple
 at the 1 % scale: docs/gradients.md) weighs 0; it was the force term of the first objective
 (force 1, no settled terms, no impact).
+
+Relative form (`LossConfig.relative`, `relative_preset()`): each performance term of each
+curvature divided by Table I's on the same curvature (`relative_terms`; contact and tank,
+0 at Table I, stay absolute), so that every curvature counts by its relative change, as
+the goals are stated. In absolute form one curvature can set the mean: on the default
+training set (11 kinds, 20 s, Table I) the step curvature's settled force error is 6.6 N^2
+against 0.015-0.063 on the other ten (measured), so the tuner lowered K_p,z and K_i,z for
+the step and the settled force rose on 11 of 11 held-out curvatures (+16 %).
 """
 
 from __future__ import annotations
@@ -81,11 +89,19 @@ class LossConfig:
     tank_margin_j: float = 0.5  # penalty starts at S_min + margin
     path_window: int = 10  # recorded samples over which the path velocity is taken
     settle_s: float = metrics.SETTLE_S  # the impact window after the first contact [s]
+    relative: bool = False  # terms relative to Table I's per curvature (module docstring)
 
     TERMS = (
         "force", "motion", "path", "alignment", "contact", "tank",
         "force_settled", "force_true_settled", "impact",
     )  # fmt: skip
+
+    @classmethod
+    def relative_preset(cls) -> LossConfig:
+        """The relative objective's weights: at Table I every performance term is 1, so a
+        weight is the price of a 100 % change of that term (on every curvature)."""
+        return cls(force=0.0, motion=1.0, path=1.0, alignment=0.5, contact=10.0, tank=10.0,
+                   force_settled=1.0, force_true_settled=1.0, impact=1.0, relative=True)  # fmt: skip
 
     def validate(self) -> LossConfig:
         for t in self.TERMS:
@@ -109,7 +125,7 @@ class LossConfig:
         if bad:
             raise TuningError(f"unknown loss settings {sorted(bad)}; known: {sorted(known)}")
         types = {f.name: type(getattr(cls(), f.name)) for f in dataclasses.fields(cls)}
-        return cls(**{k: types[k](v) for k, v in d.items()}).validate()
+        return cls(**{k: _parse(types[k], v) for k, v in d.items()}).validate()
 
     def with_overrides(self, spec: str) -> LossConfig:
         """`"force=1,motion=0.02"` (the command line's --weights) on top of self."""
@@ -120,6 +136,32 @@ class LossConfig:
             k, v = item.split("=", 1)
             d[k.strip()] = v.strip()
         return LossConfig.from_dict(d)
+
+
+def _parse(kind: type, v: Any) -> Any:
+    if kind is bool and isinstance(v, str):
+        if v.lower() not in ("0", "1", "true", "false"):
+            raise TuningError(f"a boolean loss setting takes 0/1/true/false, got {v!r}")
+        return v.lower() in ("1", "true")
+    return kind(v)
+
+
+# Terms made relative in the relative form, and the floor [the term's unit] under Table I's
+# value that the division takes (a term of ~0 at Table I would otherwise explode).
+RELATIVE_FLOORS = {
+    "force": 1e-4, "motion": 1.0, "path": 1.0, "alignment": 0.01, "force_settled": 1e-4,
+    "force_true_settled": 1e-4, "impact": 1.0,
+}  # fmt: skip
+
+
+def relative_terms(terms: dict[str, jax.Array], ref: dict[str, jax.Array]) -> dict:
+    """terms / max(ref, floor) for `RELATIVE_FLOORS`' terms (ref: Table I's on the same
+    curvature, stop-gradient), the others as they are."""
+    return {
+        t: v / jnp.maximum(jax.lax.stop_gradient(ref[t]), RELATIVE_FLOORS[t])
+        if t in RELATIVE_FLOORS else v
+        for t, v in terms.items()
+    }  # fmt: skip
 
 
 def loss_terms(
@@ -200,7 +242,9 @@ def make_loss_fn(
     policy: WipingPolicy | None = None,
     rollout_fn: Callable = rollout.rollout,
 ) -> Callable[[Theta, rollout.Scene, jax.Array], tuple[jax.Array, tuple]]:
-    """loss(theta, scene, key) -> (weighted loss, (terms, failed)) for ONE environment.
+    """loss(theta, scene, key) -> (weighted loss, (terms, failed)) for ONE environment; the
+    terms are the absolute ones in either form. With loss_cfg.relative, scene is (scene,
+    ref): Table I's terms on it (`reference_data`).
 
     rollout_fn: `rollout.rollout` or a drop-in with its signature (the tests' float64 loop).
     """
@@ -208,9 +252,12 @@ def make_loss_fn(
     loss_cfg.validate()
 
     def loss(theta, scene, key):
+        if loss_cfg.relative:  # scene = (scene, Table I's terms on it): `reference_data`
+            scene, ref = scene
         params = to_params(theta, base)
         traj = rollout_fn(params, scene, policy, key, model=model, config=config)
         terms = loss_terms(traj, params, loss_cfg, policy)
-        return weighted(terms, loss_cfg), (terms, traj.failed)
+        scored = relative_terms(terms, ref) if loss_cfg.relative else terms
+        return weighted(scored, loss_cfg), (terms, traj.failed)
 
     return loss

@@ -8,14 +8,17 @@
   differentiable pad-surface penalty contact of `vaufic_jax.contact`, no MJX collision in
   the graph); held-out evaluation with `TunerConfig.eval_contact` (None: the loop's
   default), "mujoco" to judge the tuned gains under the contact they were not trained on.
-- Horizon: 12 s of simulated time per training rollout by default (`TunerConfig`), 20 s for
+- Horizon: 20 s of simulated time per training rollout by default (`TunerConfig`), as in
   evaluation. With Table I's rho_align(0) = 0 and rho_min = 0.001, rho_align rises
   logistically and the tool does not wipe for the first ~5 s: on two training curvatures
   (20 s, Table I, measured) the mean rho_align is 0.04 over 2-5 s, 0.48 over 5-8 s and 1.00
   after 8 s, and the path error is 6500 (mm/s)^2 over 2-5 s (a tool standing still scores
   ~6400), 4200 over 5-8 s and 780 after 8 s. A 5 s horizon therefore sees only the ramp,
-  where standing still is as good as wiping and the gains barely matter; 12 s holds the
-  contact transient, the ramp and 4 s of wiping at full stiffness.
+  where standing still is as good as wiping. 12 s (the default until 2026-12-15) holds the
+  ramp and 4 s of wiping, and what it taught did not hold over 20 s: gains tuned at 12 s
+  on the 11 default curvatures lowered the 12 s training loss by 14 % (by the exact law
+  too) and raised the 20 s held-out settled force by 10 % and motion y by 9 % on 11 of 11
+  (docs/tuning.md).
 - Memory: `LoopConfig(checkpoint=True)`, a `jax.checkpoint` around every 1 kHz step, so
   reverse mode stores one loop carry per step and recomputes the step's intermediates.
 - Batch: the gradient and the held-out evaluation map environments with `lax.map`,

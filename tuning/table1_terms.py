@@ -1,0 +1,55 @@
+"""Table I's loss terms per training curvature: which curvature sets which term's mean.
+
+    python tuning/table1_terms.py --out DIR     # DIR/table1_terms.json
+
+The default training set (11 curvatures, one per kind) x 20 s, JAX vision, under three loop
+settings: the training loop (smooth law, 1 solver iteration), the exact law with 1
+iteration, and the exact law with the scene's iterations (the evaluation's). Prints each
+setting's mean terms; the JSON holds every curvature's (docs/tuning.md cites it: in
+absolute form the step curvature's settled force error is ~100x the others').
+"""
+
+import argparse
+import json
+import pathlib
+
+import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
+
+# isort: split
+import numpy as np
+
+from vaufic_jax import controller, report, robot, rollout, tuning
+from vaufic_jax.controller import ControllerOptions, Smoothing
+from vaufic_jax.tuning.loss import make_loss_fn
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--out", type=pathlib.Path, required=True)
+    ap.add_argument("--duration", type=float, default=20.0)
+    a = ap.parse_args()
+    cfg = tuning.TunerConfig()
+    scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, cfg.n_train, stratify=True)
+    base = controller.make_params()
+    theta = tuning.from_params(base, cfg.names)
+    smooth = ControllerOptions(smoothing=Smoothing(enabled=True, temperature=cfg.temperature))
+    out = {"kinds": list(kinds), "duration_s": a.duration, "machine": report.machine()}
+    for name, iterations, opts in [
+        ("training_loop", 1, smooth),
+        ("exact_law_1_iteration", 1, ControllerOptions()),
+        ("exact_law_scene_iterations", None, ControllerOptions()),
+    ]:
+        config = rollout.LoopConfig(duration_s=a.duration, vision=cfg.vision, options=opts)
+        model = rollout.put_model(robot.load_model(solver_iterations=iterations))
+        absolute = tuning.LossConfig()  # the terms are the same in either form
+        loss = make_loss_fn(model, config.validate(), absolute, base)
+        _, info = tuning.make_value(loss, cfg.env_batch)(theta, scenes, keys)
+        terms = {k: np.asarray(v).tolist() for k, v in info["terms"].items()}
+        out[name] = terms
+        print(name, {k: round(float(np.mean(v)), 3) for k, v in terms.items()}, flush=True)
+    a.out.mkdir(parents=True, exist_ok=True)
+    (a.out / "table1_terms.json").write_text(json.dumps(out, indent=1))
+
+
+if __name__ == "__main__":
+    main()
