@@ -12,9 +12,12 @@ loop. --resume with --steps no larger than the checkpoint's re-evaluates a finis
 DIR/checkpoint/{params.json,state.npz} after every step (generation), DIR/summary.json,
 DIR/loss.png and DIR/heldout.png.
 
-Cost on a 2-core CPU (measured 2026-12-13, adam): one training step on 4 curvatures x 12 s
-is ~90 s after a ~4 min compile of the gradient graph; the held-out evaluation (8
-curvatures x 20 s, Table I and tuned) ~5 min. The default 20 steps take ~40 min in all.
+Cost on a 2-core CPU (measured 2026-12-15, adam, the defaults: 11 curvatures x 20 s): the
+gradient compiles in ~80 s, a step takes 55-65 s, the held-out evaluation (11 curvatures x
+20 s, Table I and tuned) 44 s; 20 steps take ~23 min, with --transfer-contact mujoco
+--transfer-reference mujoco 26 min, peak RSS 1.6 GB. --quick: 137 s. On one H100 a step of
+the earlier 4 x 12 s default took 22 s against the CPU's 18 s (a sequential scan over a
+small batch; README, "Tuning the gains by gradient").
 """
 
 import argparse

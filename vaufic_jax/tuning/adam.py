@@ -122,7 +122,8 @@ def tune_adam(
 
     value_and_grad / data: a `make_value_and_grad` function (jitted or already compiled;
     called as f(theta, scenes, keys, key)) and its (scenes, keys) to reuse (tests,
-    benchmarks); built from cfg when None. The estimator's key at step k is
+    benchmarks; as `training_data` gives them: with a relative loss the scenes carry Table
+    I's terms, `with_reference`); built from cfg when None. The estimator's key at step k is
     fold_in(PRNGKey(cfg.seed), k), so a resumed run draws the same noise.
     """
     cfg.validate()

@@ -89,7 +89,8 @@ def tune_cmaes(
     `cfg.population_size(n)` candidates, checkpointed to out_dir/checkpoint after each.
 
     population_value / data: a `make_population_value` function (jitted or compiled) and
-    its (scenes, keys) to reuse (tests, benchmarks); built from cfg when None.
+    its (scenes, keys) to reuse (tests, benchmarks; as `adam.training_data` gives them);
+    built from cfg when None.
     """
     cfg.validate()
     ckpt = pathlib.Path(out_dir) / "checkpoint"

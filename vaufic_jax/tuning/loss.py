@@ -49,8 +49,8 @@ Relative form (`LossConfig.relative`, `relative_preset()`): each performance ter
 curvature divided by Table I's on the same curvature (`relative_terms`; contact and tank,
 0 at Table I, stay absolute), so that every curvature counts by its relative change, as
 the goals are stated. In absolute form one curvature can set the mean: on the default
-training set (11 kinds, 20 s, Table I) the step curvature's settled force error is 6.6 N^2
-against 0.015-0.063 on the other ten (measured), so the tuner lowered K_p,z and K_i,z for
+training set (11 kinds, 20 s, Table I, exact law) the step curvature's settled force MSE is
+6.6 N^2 against 0.015-0.063 on the other ten (docs/tuning.md), so the tuner lowered K_p,z and K_i,z for
 the step and the settled force rose on 11 of 11 held-out curvatures (+16 %).
 """
 
