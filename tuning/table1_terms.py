@@ -29,10 +29,13 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0)
     a = ap.parse_args()
     cfg = tuning.TunerConfig()
-    scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, cfg.n_train, stratify=True)
+    scenes, keys, kinds = tuning.scenes_from_seed(
+        cfg.train_seed, cfg.n_train, stratify=cfg.stratify
+    )
     base = controller.make_params()
     theta = tuning.from_params(base, cfg.names)
     smooth = ControllerOptions(smoothing=Smoothing(enabled=True, temperature=cfg.temperature))
+    absolute = tuning.LossConfig()  # the terms are the same in either form
     out = {"kinds": list(kinds), "duration_s": a.duration, "machine": report.machine()}
     for name, iterations, opts in [
         ("training_loop", 1, smooth),
@@ -41,7 +44,6 @@ def main() -> None:
     ]:
         config = rollout.LoopConfig(duration_s=a.duration, vision=cfg.vision, options=opts)
         model = rollout.put_model(robot.load_model(solver_iterations=iterations))
-        absolute = tuning.LossConfig()  # the terms are the same in either form
         loss = make_loss_fn(model, config.validate(), absolute, base)
         _, info = tuning.make_value(loss, cfg.env_batch)(theta, scenes, keys)
         terms = {k: np.asarray(v).tolist() for k, v in info["terms"].items()}

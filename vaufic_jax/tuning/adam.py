@@ -7,8 +7,8 @@ optimiser's state is not reset), then checkpoints. Two safeguards, both measured
 on the default objective (README, "Tuning the gains"):
 
 - Step size: cosine decay from `learning_rate` to `lr_decay` x it over `lr_decay_steps`
-  accepted steps (`optax.cosine_decay_schedule`; lr_decay 1: constant). At a constant 0.1 the default
-  objective's loss stopped falling after 8 steps and rose again.
+  accepted steps (`optax.cosine_decay_schedule`; lr_decay 1: constant). At a constant 0.1
+  the default objective's loss stopped falling after 8 steps and rose again.
 - Backtracking: a point is accepted only if every training curvature's rollout succeeded
   and the mean loss is no higher than at the last accepted point (the loss is evaluated at
   theta itself, without noise, for every estimator). Otherwise the step from the accepted

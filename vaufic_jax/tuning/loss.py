@@ -35,8 +35,8 @@ Terms (per environment; `LossConfig` holds the weights):
 The first-contact time is read from the trajectory's contact mask (stop-gradient), so the
 windows move with the gains but are not differentiated through.
 Weights of the absolute form, `LossConfig()` (the tuner's default until 2026-12-15; the
-tuner now uses `LossConfig.relative_preset()`, below; measurements in docs/tuning.md): force_settled and
-force_true_settled 20 per N^2 (Table I's settled RMSE of ~0.14 N scores 0.4 each), motion 0.01
+tuner now uses `LossConfig.relative_preset()`, below; measurements in docs/tuning.md):
+force_settled and force_true_settled 20 per N^2 (Table I's settled RMSE of ~0.14 N scores 0.4 each), motion 0.01
 per mm^2 (10 mm RMS), path 0.01 per (mm/s)^2 (10 mm/s RMS; standing still costs 64),
 alignment 0.1 per deg^2 (~3 deg), contact 10 (10 % of the time out of contact), tank 10 per
 J^2 (0.3 J below the margin), impact 0.02 per N (Table I's ~80 N scores 1.6: raising the
@@ -50,8 +50,8 @@ curvature divided by Table I's on the same curvature (`relative_terms`; contact 
 0 at Table I, stay absolute), so that every curvature counts by its relative change, as
 the goals are stated. In absolute form one curvature can set the mean: on the default
 training set (11 kinds, 20 s, Table I, exact law) the step curvature's settled force MSE is
-6.6 N^2 against 0.015-0.063 on the other ten (docs/tuning.md), so the tuner lowered K_p,z and K_i,z for
-the step and the settled force rose on 11 of 11 held-out curvatures (+16 %).
+6.6 N^2 against 0.015-0.063 on the other ten (docs/tuning.md), so the tuner lowered K_p,z
+and K_i,z for the step and the settled force rose on 11 of 11 held-out curvatures (+16 %).
 """
 
 from __future__ import annotations

@@ -22,8 +22,8 @@
 - Memory: `LoopConfig(checkpoint=True)`, a `jax.checkpoint` around every 1 kHz step, so
   reverse mode stores one loop carry per step and recomputes the step's intermediates.
 - Batch: the gradient and the held-out evaluation map environments with `lax.map`,
-  `TunerConfig.env_batch` of them vmapped at a time; CMA-ES's population vmaps (forward only), which the loop
-  allows: it keeps its step index unbatched, so the vision capture's `lax.cond` stays a
+  `TunerConfig.env_batch` of them vmapped at a time; CMA-ES's population vmaps (forward
+  only), which the loop allows: it keeps its step index unbatched, so the vision capture's `lax.cond` stays a
   branch under vmap.
 - Vision: "jax" (depth frames cast against the height field and the JAX PCA pipeline) by
   default, so gamma sees the estimated local curvature l_s; "oracle" gives l_s = 0 and
@@ -55,7 +55,8 @@ def scenes_from_seed(
     stratify False: the first n reachable of `sample_surfaces(PRNGKey(seed))` (kinds at
     random). stratify True: scene i is of kind order[i % len(KINDS)], order a permutation
     of `KINDS` drawn from seed, its surface `sample_surfaces(fold_in(PRNGKey(seed), i),
-    kinds=(kind,))` (redrawn with the next fold while unreachable): every kind once before
+    kinds=(kind,))` (while unreachable, redrawn from fold_in(PRNGKey(seed), i + k *
+    STRATIFIED_STRIDE) at attempt k): every kind once before
     any twice, and scene i does not depend on n."""
     if n < 1:
         raise TuningError(f"need at least one scene, got n={n}")
@@ -89,6 +90,7 @@ def _first_reachable(seed: int, n: int, start: experiment.StartPose):
 
 
 STRATIFIED_ATTEMPTS = 8  # draws per scene of a stratified set before giving up
+STRATIFIED_STRIDE = 100_003  # fold offset of a redraw: past any scene index in use
 
 
 def _stratified(seed: int, n: int, start: experiment.StartPose):
@@ -98,7 +100,7 @@ def _stratified(seed: int, n: int, start: experiment.StartPose):
     for i in range(n):
         kind = KINDS[order[i % len(KINDS)]]
         for attempt in range(STRATIFIED_ATTEMPTS):
-            key = jax.random.fold_in(root, i + attempt * 100_003)
+            key = jax.random.fold_in(root, i + attempt * STRATIFIED_STRIDE)
             surf = sample_surfaces(key, 1, kinds=(kind,))
             if (scene := _scene_or_none(unstack(surf)[0], start)) is not None:
                 break
