@@ -1,10 +1,11 @@
 #!/usr/bin/env bash
-# Issue 15's GPU runs: 10,000 curvatures x 20 s in one command, and the loop's throughput and
-# profile at the best batch. For the lent device machine (one H100: jax 0.11.2 CUDA on Python
-# 3.12, no mujoco, no network), from the repository root.
+# The GPU runs: 10,000 curvatures x 20 s in one command, the loop's throughput and profile
+# at the best batch (issue 15), and tuning runs (issue 13). For the lent device machine
+# (one H100: jax 0.11.2 CUDA on Python 3.12, no mujoco, no network), from the repository root.
 #
-# Here, with network, once (about 32 MB of cp312 wheels into .whl/, git-ignored locally):
-#   echo /.whl/ >> .git/info/exclude
+# Here, with network, once (about 33 MB of cp312 wheels, evosax's included, into .whl/,
+# git-ignored locally):
+#   mkdir -p .git/info && echo /.whl/ >> .git/info/exclude
 #   bash experiments/gpu_batch.sh wheels
 # There (carry .whl; results under $OUT, at most 8 files come back):
 #   bash experiments/gpu_batch.sh install                      # mujoco wheels + this package
@@ -13,10 +14,11 @@
 #   bash experiments/gpu_batch.sh trace "$OUT/trace"            # XLA profile of one batch run
 #   bash experiments/gpu_batch.sh tunecost "$OUT/tunecost"      # gradient vs forward cost
 #   bash experiments/gpu_batch.sh tuners "$OUT/tuners" [ARGS]   # adam vs CMA-ES benchmark
+#   bash experiments/gpu_batch.sh tune DIR SECONDS [ARGS]       # optimize_gains.py, resumable
 # Each run prints its own wall time; batch10k's summary.json holds compile, run, device busy
 # and idle times and both rates (end to end, and on the device).
 set -euo pipefail
-cmd="${1:?usage: gpu_batch.sh wheels|install|batch10k DIR|throughput DIR|trace DIR}"
+cmd="${1:?usage: gpu_batch.sh wheels|install|batch10k|throughput|trace|tunecost|tuners|tune ...}"
 export PYTHONUNBUFFERED=1 XLA_PYTHON_CLIENT_PREALLOCATE=false
 # On the lent machines: keep NVLink multicast off (KINDS.md).
 export NCCL_NVLS_ENABLE=0 TORCH_SYMM_MEM_DISABLE_MULTICAST=1 NVSHMEM_DISABLE_NVLS=1
@@ -29,7 +31,7 @@ case "$cmd" in
       --platform manylinux_2_17_x86_64 --platform manylinux2014_x86_64 \
       --platform manylinux1_x86_64 -d .whl \
       mujoco==4.0.1 mujoco-core==4.0.1 mujoco-studio==4.0.1 mujoco-studio-wasm==4.0.1 \
-      mujoco-mjx==3.17.0 glfw pyopengl trimesh
+      mujoco-mjx==3.17.0 glfw pyopengl trimesh evosax==0.3.2 dotmap
     du -sh .whl
     ;;
   install)
@@ -80,6 +82,18 @@ case "$cmd" in
     # adam (gradients through the loop) vs CMA-ES, 3 seeds, the same rollout budget.
     shift 2
     PYTHONPATH="$site" python3 tuning/benchmark_tuner.py --out "$out" "$@" 2>&1 | tee "$out.log"
+    ;;
+  tune)
+    out="${2:?output folder}"
+    limit="${3:?wall-clock limit, s}"
+    # optimize_gains.py under a wall-clock limit (the lent machine's calls last at most 10
+    # minutes): the same command again resumes from out/checkpoint (every finished step or
+    # generation is there), and once all steps are done it evaluates and writes summary.json.
+    shift 3
+    resume=()
+    [[ -f "$out/checkpoint/state.npz" ]] && resume=(--resume)
+    timeout --signal=INT "$limit" env PYTHONPATH="$site" python3 tuning/optimize_gains.py \
+      --out "$out" "${resume[@]}" "$@" >>"$out.log" 2>&1 || echo "tune: exit $? (124: the limit)"
     ;;
   *)
     echo "unknown command $cmd" >&2

@@ -33,7 +33,8 @@ DIR/gradient_quality.json, with the command. docs/gradients.md has the measureme
 
 --measure-cost: time and RSS high-water of one value_and_grad of the full 20 s experiment
 on --cost-n (8) curvatures vs the forward loss of the same batch, each in a subprocess
-(RSS is per process), compile time reported apart.
+(RSS is per process), compile time reported apart, and the call's own buffers by XLA's
+memory analysis (temporaries, arguments, outputs: what the run needs once compiled).
 """
 
 import argparse
@@ -95,12 +96,17 @@ def child(
     compile_s = time.perf_counter() - t0
     rss_compile = _rss_gb()
     out, run_s = _timed(compiled, theta, scenes, keys)
+    ma = compiled.memory_analysis()  # XLA's buffers of the call (the run's own memory)
+    buffers = None if ma is None else (
+        ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
+    ) / 1e9  # fmt: skip
     return {
         "mode": mode, "n_envs": n, "duration_s": duration_s, "checkpoint": checkpoint,
         "contact": contact, "env_batch": env_batch,
         "compile_s": compile_s, "run_s": run_s, "env_steps_per_s": n * duration_s * 1e3 / run_s,
         "rss_before_compile_gb": rss0, "rss_peak_after_compile_gb": rss_compile,
-        "rss_peak_gb": _rss_gb(), "loss": float(out[0]), "ok": np.asarray(out[-1]["ok"]).tolist(),
+        "rss_peak_gb": _rss_gb(), "xla_buffers_gb": buffers,
+        "loss": float(out[0]), "ok": np.asarray(out[-1]["ok"]).tolist(),
     }  # fmt: skip
 
 
@@ -131,6 +137,7 @@ def measure_cost(n: int, duration_s: float, extra: list[str], contact: str, env_
     if "run_s" in fwd and "run_s" in grd:
         out["grad_over_forward_time"] = grd["run_s"] / fwd["run_s"]
         out["grad_rss_peak_gb"] = grd["rss_peak_gb"]
+        out["grad_xla_buffers_gb"] = grd.get("xla_buffers_gb")
         out["goal"] = {"time_ratio_at_most": 4.0, "rss_gb_at_most": 1.0}
         out["meets_goal"] = bool(out["grad_over_forward_time"] <= 4 and grd["rss_peak_gb"] <= 1)
     return out
