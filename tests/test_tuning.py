@@ -726,6 +726,43 @@ def test_optimize_gains_quick_defaults_and_overrides():
     )
 
 
+def test_front_tabulates_each_runs_changes_and_weights(tmp_path: pathlib.Path):
+    import importlib.util
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "tuning" / "front.py"
+    spec = importlib.util.spec_from_file_location("front", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    keys = (*tuning.GOALS, *tuning.NO_LOWER)
+
+    def ev(scale):  # two curvatures; tuned = Table I x scale on every metric
+        envs = [{k: v for k in keys} for v in (1.0, 3.0)]
+        tuned = [{k: x * scale for k, x in e.items()} for e in envs]
+        a = {"per_env": envs, "summary": {k: {"mean": 2.0} for k in keys}}
+        b = {"per_env": tuned, "summary": {k: {"mean": 2.0 * scale} for k in keys}}
+        return {"loop": "mjx", "contact": "smooth", "vision": "jax",
+                "goals": tuning.goals(a, b), "tuned_minus_table1": tuning.paired(a, b)}  # fmt: skip
+
+    def summary(scale, weights):
+        loss = dataclasses.asdict(tuning.LossConfig.relative_preset().with_overrides(weights))
+        return {"config": {"loss": loss, "method": "adam"}, "train": {"loss": [5.5, 4.0]},
+                "heldout": ev(scale), "transfer": {"mujoco": {**ev(scale), "contact": "mujoco"}}}  # fmt: skip
+
+    out = mod.front({"a": summary(0.6, ""), "b": summary(1.1, "impact=3")})
+    assert list(out["evaluations"]) == ["mjx loop, smooth contact, jax vision",
+                                        "mjx loop, mujoco contact, jax vision"]  # fmt: skip
+    assert out["runs"]["a"]["weights"] == "preset weights"
+    assert out["runs"]["b"]["weights"] == "impact=3"
+    held = out["evaluations"]["mjx loop, smooth contact, jax vision"]
+    assert held["a"]["force_rmse_settled_n"] == {
+        "relative_change": pytest.approx(-0.4), "goal": -0.3, "met": True, "n_better": 2, "n": 2
+    }  # fmt: skip
+    assert held["b"]["motion_mae_x_mm"]["n_better"] == 0 and not held["b"]["impact_peak_n"]["met"]
+    assert held["b"]["tank_force_min_j"]["n_better"] == 2  # higher is better for the tanks
+    table = mod.markdown(out)
+    assert "| settled force RMSE, observer | -30 % | -40 % (2/2) | +10 % (0/2) |" in table
+
+
 def test_env_batch_gives_the_same_gradient_as_one_at_a_time():
     """lax.map one environment at a time vs vmapped in pairs: the same per-env values and
     gradients (a quadratic stand-in for the loop, so only the batching differs)."""

@@ -1,7 +1,7 @@
 """Figures of the paper's experiment (Figs. 2 and 3) from a `Trajectory`, of a tuning run
-(loss per step, held-out metrics, tuner against tuner), of the ablation study (paired
-differences with their CIs), and the figure saver every module and script uses (matplotlib,
-Agg)."""
+(loss per step, held-out metrics, tuner against tuner, the front between weightings), of the
+ablation study (paired differences with their CIs), and the figure saver every module and
+script uses (matplotlib, Agg)."""
 
 from __future__ import annotations
 
@@ -238,6 +238,31 @@ def plot_tuner_comparison(out: dict[str, Any], path: pathlib.Path) -> None:
     axes[1].set_xlabel("wall-clock [s]")
     axes[0].legend(fontsize=8)
     fig.tight_layout()
+    save_figure(fig, path)
+
+
+def plot_front(result: dict[str, Any], labels: Sequence[str], path: pathlib.Path) -> None:
+    """Weightings of the objective side by side (`tuning/front.py`'s result): per evaluation
+    (a panel), each goal metric's relative change of the held-out mean against Table I, one
+    bar per run; the dashed ticks are the goals (-30 %, or no worse)."""
+    evals, names = list(result["evaluations"]), list(result["runs"])
+    fig, axes = plt.subplots(1, len(evals), figsize=(3.6 * len(evals) + 1.5, 4.2), sharey=True,
+                             squeeze=False, constrained_layout=True)  # fmt: skip
+    y, h = np.arange(len(labels)), 0.8 / len(names)
+    for ax, ev in zip(axes[0], evals, strict=True):
+        table = result["evaluations"][ev]
+        for j, n in enumerate(names):
+            v = [100 * (c["relative_change"] or 0.0) for c in table[n].values()]
+            ax.barh(y + (j - (len(names) - 1) / 2) * h, v, height=h, color=f"C{j}",
+                    label=f"{n} ({result['runs'][n]['weights']})")  # fmt: skip
+        ax.plot([100 * c["goal"] for c in table[names[0]].values()], y, "k|", ms=14, mew=1.5)
+        ax.axvline(0, color="k", lw=0.6)
+        ax.set_title(ev, fontsize=9)
+        ax.set_xlabel("tuned vs Table I [%]")
+        ax.grid(alpha=0.3, axis="x")
+    axes[0, 0].set_yticks(y, labels, fontsize=8)
+    axes[0, 0].invert_yaxis()
+    fig.legend(*axes[0, 0].get_legend_handles_labels(), loc="outside lower center", fontsize=8)
     save_figure(fig, path)
 
 
