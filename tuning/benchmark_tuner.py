@@ -14,6 +14,8 @@ same curvatures, start at Table I and get the same --budget of rollouts; each ru
 times (the first-order gradient is deterministic: adam runs once). The report gives the
 rollouts each needs to reach CMA-ES's final loss (mean over its seeds), and wall-clock
 curves (CMA-ES's vmapped population is cheaper per rollout than the lax.map forward).
+--resume continues each run from its checkpoint in DIR and reuses the finished ones (the
+cost ratios are measured again).
 
 --gradient-quality NAME,NAME,..: at Table I on the training batch, each gradient
 estimator's gradients (`truncated` cuts the backward pass every --truncate s, default 3; the
@@ -190,7 +192,8 @@ def _adam_runs(a, cfg, name, loss, data, theta0, key0, t_fwd, seeds) -> tuple[li
         if seed and name not in tuning.gradients.SAMPLED:
             break
         cs = dataclasses.replace(c, steps=steps, seed=seed)
-        res = tuning.tune(cs, a.out / f"adam_{name}_seed{seed}", value_and_grad=vg, data=data)
+        res = tuning.tune(cs, a.out / f"adam_{name}_seed{seed}", resume=a.resume,
+                          value_and_grad=vg, data=data)  # fmt: skip
         runs.append({"seed": seed, **_curve(res.history, per_step),
                      "n_rejected": sum(not h["accepted"] for h in res.history),
                      "params": tuning.params_json(res.best_params, cfg.names)})  # fmt: skip
@@ -236,7 +239,8 @@ def tuner_vs_cmaes(a: argparse.Namespace) -> dict:
     runs["cmaes"] = []
     for seed in range(a.seeds):
         c = dataclasses.replace(cfg, method="cmaes", steps=gens, seed=seed, population=pop_size)
-        res = tuning.tune(c, a.out / f"cmaes_seed{seed}", population_value=pop, data=data)
+        res = tuning.tune(c, a.out / f"cmaes_seed{seed}", resume=a.resume,
+                          population_value=pop, data=data)  # fmt: skip
         runs["cmaes"].append({"seed": seed, **_curve(res.history, pop_size * a.n_train),
                               "params": tuning.params_json(res.best_params, cfg.names)})  # fmt: skip
     cma_final = float(np.mean([r["best"][-1] for r in runs["cmaes"]]))
@@ -408,6 +412,11 @@ def main() -> None:
         help="rollouts per run (1 gradient step = n_train x the measured ratio)",
     )
     ap.add_argument("--seeds", type=int, default=3, help="runs per method")
+    ap.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue each run from DIR/<run>/checkpoint (a finished one is reused)",
+    )
     ap.add_argument("--estimator", default="first_order", choices=tuning.ESTIMATORS,
                     help="adam's gradient estimator in the comparison")  # fmt: skip
     ap.add_argument("--also-estimators", default="",
