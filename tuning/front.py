@@ -34,7 +34,8 @@ HELDOUT = "heldout"  # the run's own evaluation (the training contact); "transfe
 
 
 def weights_changed(summary: dict) -> str:
-    """The run's loss weights that differ from the relative preset ("preset" if none)."""
+    """The run's loss weights that differ from the relative preset ("preset weights" if none,
+    "absolute objective" for a run on the absolute form)."""
     preset, used = LossConfig.relative_preset(), summary["config"]["loss"]
     diff = [f"{t}={used[t]:g}" for t in LossConfig.TERMS if used[t] != getattr(preset, t)]
     return (", ".join(diff) or "preset weights") if used["relative"] else "absolute objective"
@@ -62,7 +63,7 @@ def front(runs: dict[str, dict]) -> dict:
     table = {}
     for e in [HELDOUT, *shared]:
         evs = {n: s[HELDOUT] if e == HELDOUT else s["transfer"][e] for n, s in runs.items()}
-        ev = evs[next(iter(evs))]
+        ev = next(iter(evs.values()))
         label = f"{ev['loop']} loop, {ev['contact']} contact, {ev['vision']} vision"
         table[label] = {n: evaluation_changes(v) for n, v in evs.items()}
     meta = {

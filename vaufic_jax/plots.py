@@ -244,7 +244,7 @@ def plot_tuner_comparison(out: dict[str, Any], path: pathlib.Path) -> None:
 def plot_front(result: dict[str, Any], labels: Sequence[str], path: pathlib.Path) -> None:
     """Weightings of the objective side by side (`tuning/front.py`'s result): per evaluation
     (a panel), each goal metric's relative change of the held-out mean against Table I, one
-    bar per run; the dashed ticks are the goals (-30 %, or no worse)."""
+    bar per run; the black ticks are the goals (-30 %, or no worse: 0)."""
     evals, names = list(result["evaluations"]), list(result["runs"])
     fig, axes = plt.subplots(1, len(evals), figsize=(3.6 * len(evals) + 1.5, 4.2), sharey=True,
                              squeeze=False, constrained_layout=True)  # fmt: skip
