@@ -74,11 +74,12 @@ def _run(name, f, theta, **kw):
     return tuning.ESTIMATOR_FNS[name](f, theta, jax.random.PRNGKey(3), cfg)
 
 
+@pytest.mark.parametrize("autodiff", tuning.gradients.AUTODIFF)
 @pytest.mark.parametrize("name", ["first_order", "truncated"])
-def test_first_order_is_the_exact_gradient_and_matches_finite_differences(name):
+def test_first_order_is_the_exact_gradient_and_matches_finite_differences(name, autodiff):
     with jax.enable_x64(True):
         theta = _theta64()
-        est = _run(name, _smooth, theta)
+        est = _run(name, _smooth, theta, autodiff=autodiff)
         g = np.asarray(_flat(est.grad))
         t = np.asarray(_flat(theta))
         exact = A @ t + B + C * np.cos(t)
@@ -99,6 +100,28 @@ def test_randomized_smoothing_gives_the_smoothed_gradient():
         assert np.all(err <= K_SIGMA * se), (err, se)
         assert est.n_rollouts == K + 1 and int(est.info["kept"]) == K
         assert float(est.value) == pytest.approx(float(_smooth(theta)[0]), rel=1e-14)
+
+
+def test_forward_mode_samples_match_reverse_mode():
+    """randomized_smoothing / alpha_order with autodiff="forward": the same estimate as
+    reverse mode from the same samples (only how each sample's gradient is taken differs)."""
+    with jax.enable_x64(True):
+        theta = _theta64()
+        for name in ("randomized_smoothing", "alpha_order"):
+            rev = _run(name, _smooth, theta)
+            fwd = _run(name, _smooth, theta, autodiff="forward")
+            np.testing.assert_allclose(_flat(fwd.grad), _flat(rev.grad), rtol=1e-12)
+            assert float(fwd.value) == float(rev.value)
+    with pytest.raises(tuning.TuningError, match="autodiff"):
+        tuning.EstimatorConfig(autodiff="central").validate()
+
+
+def test_auto_autodiff_takes_forward_mode_on_a_gpu_or_for_few_parameters():
+    r = tuning.gradients.resolve_autodiff
+    n = tuning.gradients.FORWARD_MAX_PARAMS_CPU
+    assert r("auto", n, "cpu") == "forward" and r("auto", n + 1, "cpu") == "reverse"
+    assert r("auto", 23, "gpu") == "forward" and r("reverse", 2, "gpu") == "reverse"
+    assert r("forward", 100, "cpu") == "forward"
 
 
 def test_zeroth_order_gives_the_smoothed_gradient():

@@ -691,6 +691,27 @@ def test_tuner_float32_gradient_matches_float64(grad_setup, grad_x64):
 
 
 @pytest.mark.slow
+def test_forward_mode_gradient_through_the_loop_equals_reverse_mode(grad_setup, grad_x64):
+    """autodiff="forward" (jacfwd, no tape) through the whole float64 loop: the reverse-mode
+    gradient that matches finite differences, to float64 rounding."""
+    scenes, keys, base, cfg = grad_setup
+    theta, value64, grad64, _, _ = grad_x64
+    with jax.enable_x64(True):
+        loss = tuning.make_loss_fn(
+            tuning.train_model(), cfg, tuning.LossConfig(), _f64(base), _f64(paper_policy()),
+            _rollout_x64,
+        )  # fmt: skip
+        est = tuning.EstimatorConfig(autodiff="forward")
+        value, grad, info = tuning.make_value_and_grad(loss, estimator=est)(
+            theta, _f64(scenes), keys
+        )
+    assert bool(info["ok"][0]) and float(value) == pytest.approx(float(value64), rel=1e-12)
+    for n in GRAD_NAMES:
+        np.testing.assert_allclose(np.asarray(grad[n]), np.asarray(grad64[n]), rtol=1e-8,
+                                   atol=1e-10 * float(np.max(np.abs(grad64[n]))))  # fmt: skip
+
+
+@pytest.mark.slow
 def test_cmaes_real_loop_end_to_end(tmp_path: pathlib.Path):
     """Two generations of 4 candidates x 2 curvatures x 0.2 s through the training loop, in
     one vmapped call per generation (the compile is most of the ~1 min)."""

@@ -81,18 +81,26 @@ def _rss_gb() -> float:
     return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1e6  # KiB on Linux
 
 
+COST_MODES = ("forward", "grad", "jacfwd")  # the loss; its reverse- / forward-mode gradient
+
+
 def child(
-    mode: str, n: int, duration_s: float, checkpoint: bool, contact: str, env_batch: int
-) -> dict:
-    """One measurement in this process: compile, then one call."""
+    mode: str, n: int, duration_s: float, checkpoint: bool, contact: str, env_batch: int,
+    names: tuple[str, ...] | None = None,
+) -> dict:  # fmt: skip
+    """One measurement in this process: compile, then one call. names: the tuned parameters
+    (None: the tuner's default)."""
     cfg = tuning.TunerConfig(contact=contact)
+    cfg = cfg if names is None else dataclasses.replace(cfg, names=names).validate()
     scenes, keys, _, base, loss = _setup(n, duration_s, cfg, checkpoint)
     theta = tuning.from_params(base, cfg.names)
     rss0 = _rss_gb()
     if mode == "forward":
         f = tuning.make_value(loss, env_batch)
     else:
-        f = tuning.make_value_and_grad(loss, env_batch=env_batch)
+        autodiff = "forward" if mode == "jacfwd" else "reverse"
+        est = tuning.EstimatorConfig(autodiff=autodiff)
+        f = tuning.make_value_and_grad(loss, env_batch=env_batch, estimator=est)
     t0 = time.perf_counter()
     compiled = f.lower(theta, scenes, keys).compile()
     compile_s = time.perf_counter() - t0
@@ -103,7 +111,8 @@ def child(
         ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
     ) / 1e9  # fmt: skip
     return {
-        "mode": mode, "n_envs": n, "duration_s": duration_s, "checkpoint": checkpoint,
+        "mode": mode, "n_params": sum(int(np.size(v)) for v in theta.values()),
+        "n_envs": n, "duration_s": duration_s, "checkpoint": checkpoint,
         "contact": contact, "env_batch": env_batch,
         "compile_s": compile_s, "run_s": run_s, "env_steps_per_s": n * duration_s * 1e3 / run_s,
         "rss_before_compile_gb": rss0, "rss_peak_after_compile_gb": rss_compile,
@@ -112,9 +121,13 @@ def child(
     }  # fmt: skip
 
 
-def measure_cost(n: int, duration_s: float, extra: list[str], contact: str, env_batch: int) -> dict:
+def measure_cost(
+    n: int, duration_s: float, extra: list[str], contact: str, env_batch: int,
+    names: tuple[str, ...] | None = None,
+) -> dict:  # fmt: skip
     """Forward and gradient of n curvatures x duration_s, each in its own process, env_batch
-    environments vmapped together in both; `extra` adds "mode:duration:checkpoint[:batch]"."""
+    environments vmapped together in both; `extra` adds "mode:duration:checkpoint[:batch]"
+    (mode one of COST_MODES); names: the tuned parameters (None: the tuner's)."""
     runs = {}
     modes = [("forward", duration_s, True, env_batch), ("grad", duration_s, True, env_batch)]
     for spec in extra:  # e.g. "grad:2:0" = gradient, 2 s, no checkpoint; "grad:2:1:8"
@@ -124,6 +137,7 @@ def measure_cost(n: int, duration_s: float, extra: list[str], contact: str, env_
         cmd = [sys.executable, __file__, "--child", mode, "--cost-n", str(n)]
         cmd += ["--cost-duration", str(d), "--cost-checkpoint", str(int(ck))]
         cmd += ["--contact", contact, "--env-batch", str(b)]
+        cmd += ["--cost-names", ",".join(names)] if names else []
         print("measuring", mode, f"{n} envs x {d} s, checkpoint={ck}, env_batch={b}", flush=True)
         res = subprocess.run(cmd, capture_output=True, text=True, check=False)
         line = [ln for ln in res.stdout.splitlines() if ln.startswith("{")]
@@ -142,6 +156,10 @@ def measure_cost(n: int, duration_s: float, extra: list[str], contact: str, env_
         out["grad_xla_buffers_gb"] = grd.get("xla_buffers_gb")
         out["goal"] = {"time_ratio_at_most": 4.0, "rss_gb_at_most": 1.0}
         out["meets_goal"] = bool(out["grad_over_forward_time"] <= 4 and grd["rss_peak_gb"] <= 1)
+    jac = runs.get(f"jacfwd_{duration_s:g}s_ckpt1_batch{env_batch}", {})
+    if "run_s" in fwd and "run_s" in jac:
+        out["jacfwd_over_forward_time"] = jac["run_s"] / fwd["run_s"]
+        out["jacfwd_rss_peak_gb"] = jac["rss_peak_gb"]
     return out
 
 
@@ -434,7 +452,8 @@ def main() -> None:
     ap.add_argument("--cost-duration", type=float, default=20.0)
     ap.add_argument("--cost-checkpoint", type=int, default=1)
     ap.add_argument("--cost-extra", nargs="*", default=[],
-                    help='mode:duration:checkpoint[:env_batch], e.g. "grad:2:0" "grad:2:1:8"')  # fmt: skip
+                    help='mode:duration:checkpoint[:env_batch], mode forward|grad|jacfwd, e.g. '
+                    '"grad:2:0" "jacfwd:3:1:4"')  # fmt: skip
     ap.add_argument("--env-batch", type=int, default=1,
                     help="environments vmapped together in the forward and gradient passes")  # fmt: skip
     ap.add_argument(
@@ -451,11 +470,14 @@ def main() -> None:
                     help="loss evaluations at ~1e-6 offsets: float rounding noise of the loss")  # fmt: skip
     ap.add_argument("--per-term", action="store_true",
                     help="forward-mode Jacobian of every loss term and per-term slopes")  # fmt: skip
-    ap.add_argument("--child", choices=["forward", "grad"], help=argparse.SUPPRESS)
+    ap.add_argument("--cost-names", type=lambda s: tuple(s.split(",")), default=None,
+                    help='the tuned parameters of the cost runs, e.g. "C_m,alpha,xi,gamma" '
+                    "(default: the tuner's)")  # fmt: skip
+    ap.add_argument("--child", choices=COST_MODES, help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.child:
         print(json.dumps(child(a.child, a.cost_n, a.cost_duration, bool(a.cost_checkpoint),
-                               a.contact, a.env_batch)))  # fmt: skip
+                               a.contact, a.env_batch, a.cost_names)))  # fmt: skip
         return
     if a.out is None:
         ap.error("--out is required")
@@ -471,7 +493,9 @@ def main() -> None:
         gq = gradient_quality(a)
         (a.out / "gradient_quality.json").write_text(json.dumps(gq, indent=1))
     if a.measure_cost or (a.cost_only and not a.gradient_quality):
-        cost = measure_cost(a.cost_n, a.cost_duration, a.cost_extra, a.contact, a.env_batch)
+        cost = measure_cost(
+            a.cost_n, a.cost_duration, a.cost_extra, a.contact, a.env_batch, a.cost_names
+        )
         (a.out / "cost.json").write_text(json.dumps(cost, indent=1))
         print(json.dumps({k: v for k, v in cost.items() if k != "runs"}, indent=1))
 

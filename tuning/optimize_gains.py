@@ -15,9 +15,10 @@ DIR/loss.png and DIR/heldout.png.
 Cost on a 2-core CPU (measured 2026-12-15, adam, the defaults: 11 curvatures x 20 s): the
 gradient compiles in ~80 s, a step takes 55-65 s, the held-out evaluation (11 curvatures x
 20 s, Table I and tuned) 44 s; 20 steps take ~23 min, with --transfer-contact mujoco
---transfer-reference mujoco 26 min, peak RSS 1.6 GB. --quick: 137 s. On one H100 a step of
-the earlier 4 x 12 s default took 22 s against the CPU's 18 s (a sequential scan over a
-small batch; README, "Tuning the gains by gradient").
+--transfer-reference mujoco 26 min, peak RSS 1.6 GB. --quick: 137 s. On an H200
+(2026-12-19, reverse mode) setup and compile took 184 s and a step 41-53 s; forward mode,
+which --autodiff auto takes on a GPU, halves the gradient's time there (README, "Tuning
+the gains by gradient").
 """
 
 import argparse
@@ -83,6 +84,13 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
         "--smoothing-sigma", type=float, default=d.estimator.sigma, help="their log-space std"
     )
     ap.add_argument(
+        "--autodiff",
+        default=d.estimator.autodiff,
+        choices=tuning.gradients.AUTODIFF,
+        help="first-order gradients by reverse or forward mode (jacfwd); auto: forward on a "
+        "GPU or for at most 12 parameters, e.g. --no-force-gains (README, 'Cost of a gradient')",
+    )
+    ap.add_argument(
         "--bias-tol",
         type=float,
         default=d.estimator.bias_tol,
@@ -132,8 +140,9 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     loss = loss.with_overrides(a.weights)
     names = tuning.DEFAULT_NAMES + (() if a.no_force_gains else tuning.FORCE_NAMES)
     est = tuning.EstimatorConfig(
-        name=a.estimator, samples=a.samples, sigma=a.smoothing_sigma, bias_tol=a.bias_tol
-    )
+        name=a.estimator, samples=a.samples, sigma=a.smoothing_sigma, bias_tol=a.bias_tol,
+        autodiff=a.autodiff,
+    )  # fmt: skip
     cfg = tuning.TunerConfig(
         names=names, method=a.method, steps=a.steps, n_train=a.n_train, train_seed=a.train_seed,
         duration_s=a.duration, learning_rate=a.lr, lr_decay=a.lr_decay,
@@ -164,6 +173,7 @@ def main() -> None:
         "machine": report.machine(),
         "train": {
             "method": cfg.method,
+            "autodiff": _autodiff_used(cfg, table1) if cfg.method == "adam" else None,
             "compile_s": res.compile_s,
             "wall_s": train_s,
             "step_wall_s": [h["wall_s"] for h in res.history],
@@ -200,6 +210,12 @@ def main() -> None:
     (a.out / "summary.json").write_text(json.dumps(summary, indent=1, default=_default))
     print(f"{summary['wall_s']:.0f} s in all; wrote {a.out}/summary.json, loss.png"
           + (", heldout.png" if cfg.n_heldout else ""))  # fmt: skip
+
+
+def _autodiff_used(cfg: tuning.TunerConfig, params) -> str:
+    theta = tuning.from_params(params, cfg.names)
+    n_params = sum(int(v.size) for v in theta.values())
+    return tuning.gradients.resolve_autodiff(cfg.estimator.autodiff, n_params)
 
 
 def _default(o):

@@ -20,6 +20,9 @@ sample):
                           order estimate: alpha |g1 - g0| <= gamma - eps, eps the vector
                           Bernstein bound on the zeroth-order mean's error at confidence
                           1 - delta; alpha = 0 where eps > gamma
+A first-order gradient (first_order, truncated, each sample of randomized_smoothing and
+alpha_order) is taken in reverse mode (the default) or forward mode
+(`EstimatorConfig.autodiff`, `value_and_grad`): the same number, at other costs.
 
 - Full horizon by default rather than truncated backpropagation (`TunerConfig.truncate_s`),
   because the gains act through slow state: cutting the whole carry every 0.5 s zeroes
@@ -67,6 +70,11 @@ from vaufic_jax.tuning.params import Theta, TuningError
 
 ESTIMATORS = ("first_order", "truncated", "randomized_smoothing", "zeroth_order", "alpha_order")
 SAMPLED = ("randomized_smoothing", "zeroth_order", "alpha_order")
+AUTODIFF = ("auto", "reverse", "forward")
+# "auto": forward mode up to this many parameters on a CPU, and on a GPU at any size
+# (measured, README "Cost of a gradient": on the 2-core CPU forward / reverse time was 0.47
+# at 4 parameters, 0.63 at 10, 2.1 at 23; on an H200 0.51 at 23).
+FORWARD_MAX_PARAMS_CPU = 12
 DEFAULT_TRUNCATE_S = 3.0  # the `truncated` estimator's window when none is given
 
 
@@ -79,10 +87,13 @@ class EstimatorConfig:
     sigma: float = 0.05  # perturbation std in log space (5 % per parameter)
     bias_tol: float = 0.5  # alpha_order: gamma as a fraction of |zeroth-order mean|
     confidence: float = 0.95  # alpha_order: 1 - delta of the Bernstein bound
+    autodiff: str = "auto"  # how a first-order gradient is taken (`resolve_autodiff`)
 
     def validate(self) -> EstimatorConfig:
         if self.name not in ESTIMATORS:
             raise TuningError(f"estimator must be one of {ESTIMATORS}, got {self.name!r}")
+        if self.autodiff not in AUTODIFF:
+            raise TuningError(f"autodiff must be one of {AUTODIFF}, got {self.autodiff!r}")
         if self.samples < 2 or not self.sigma > 0:
             raise TuningError("an estimator needs samples >= 2 and sigma > 0")
         if not (self.bias_tol >= 0 and 0 < self.confidence < 1):
@@ -102,10 +113,45 @@ class Estimate(NamedTuple):
     info: dict[str, jax.Array]  # diagnostics: alpha, eps, samples kept
 
 
+def resolve_autodiff(autodiff: str, n_params: int, backend: str | None = None) -> str:
+    """ "reverse" or "forward" for `autodiff` ("auto": forward on a GPU, or on other
+    backends for at most FORWARD_MAX_PARAMS_CPU parameters; backend None: JAX's default)."""
+    if autodiff != "auto":
+        return autodiff
+    backend = jax.default_backend() if backend is None else backend
+    return "forward" if backend == "gpu" or n_params <= FORWARD_MAX_PARAMS_CPU else "reverse"
+
+
+def value_and_grad(loss_fn: Callable, autodiff: str = "auto") -> Callable:
+    """theta -> ((value, aux), gradient) of loss_fn: theta -> (value, aux).
+
+    "reverse": `jax.value_and_grad`, one backward pass whatever theta's size d.
+    "forward": `jax.jacfwd`, d tangents pushed through the forward pass together, no tape:
+    the same gradient (to float rounding), at a cost that grows with d.
+    "auto": `resolve_autodiff` at trace time. Measured on the training loop (README, "Cost of
+    a gradient"): forward mode is the cheaper for d <= 10 on the 2-core CPU and 2.1x the
+    dearer at the default d = 23; on an H200 it is 2x the faster at d = 23 (2.6x a forward
+    rollout against reverse mode's 5.2x)."""
+
+    def f(theta):
+        flat, unravel = ravel_pytree(theta)
+        if resolve_autodiff(autodiff, flat.size) == "reverse":
+            return jax.value_and_grad(loss_fn, has_aux=True)(theta)
+
+        def g(x):
+            value, aux = loss_fn(unravel(x))
+            return value, (value, aux)
+
+        jac, (value, aux) = jax.jacfwd(g, has_aux=True)(flat)
+        return (value, aux), unravel(jac)
+
+    return f
+
+
 def first_order(loss_fn: Callable, theta: Theta, key: jax.Array, cfg: EstimatorConfig) -> Estimate:
     """The exact gradient of this rollout (full horizon, or cut where the loop cuts it)."""
     del key
-    (value, aux), grad = jax.value_and_grad(loss_fn, has_aux=True)(theta)
+    (value, aux), grad = value_and_grad(loss_fn, cfg.autodiff)(theta)
     return Estimate(value, grad, 1, aux, {})
 
 
@@ -123,7 +169,7 @@ def _samples(
         return loss_fn(unravel(x))
 
     if grad:
-        (values, aux), grads = jax.vmap(jax.value_and_grad(f, has_aux=True))(points)
+        (values, aux), grads = jax.vmap(value_and_grad(f, cfg.autodiff))(points)
         kept = jnp.isfinite(values[1:]) & jnp.all(jnp.isfinite(grads[1:]), axis=1)
     else:
         (values, aux), grads = jax.vmap(f)(points), None
