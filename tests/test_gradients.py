@@ -108,7 +108,7 @@ def test_forward_mode_samples_match_reverse_mode():
     with jax.enable_x64(True):
         theta = _theta64()
         for name in ("randomized_smoothing", "alpha_order"):
-            rev = _run(name, _smooth, theta)
+            rev = _run(name, _smooth, theta, autodiff="reverse")
             fwd = _run(name, _smooth, theta, autodiff="forward")
             np.testing.assert_allclose(_flat(fwd.grad), _flat(rev.grad), rtol=1e-12)
             assert float(fwd.value) == float(rev.value)

@@ -402,8 +402,11 @@ def test_direction_aggregate_averages_unit_gradients():
         tuning.make_value_and_grad(_fake_loss, aggregate="median")
 
 
-def _fake_tune(tmp_path, steps, resume, lr=0.1):
-    cfg = tuning.TunerConfig(names=("K_max_ee", "C_m"), steps=steps, n_train=2, learning_rate=lr)
+def _fake_tune(tmp_path, steps, resume, lr=0.1, autodiff="auto"):
+    cfg = tuning.TunerConfig(
+        names=("K_max_ee", "C_m"), steps=steps, n_train=2, learning_rate=lr,
+        estimator=tuning.EstimatorConfig(autodiff=autodiff),
+    )  # fmt: skip
     data = ((jnp.array([0.0, 1.0]), jnp.zeros(2)), jnp.zeros((2, 2), jnp.uint32))
     vg = tuning.make_value_and_grad(_fake_loss)
     return tuning.tune(cfg, tmp_path, resume=resume, progress=False, value_and_grad=vg, data=data)
@@ -432,6 +435,8 @@ def test_tune_resume_continues_optimizer_state(tmp_path: pathlib.Path):
     assert np.all(np.asarray(resumed.theta["K_max_ee"]) >= np.asarray(lo["K_max_ee"]))
     with pytest.raises(tuning.TuningError, match="another configuration"):
         _fake_tune(tmp_path / "b", 8, resume=True, lr=0.2)
+    # How the gradient is taken may change on resume (the same gradient): e.g. on a GPU.
+    assert _fake_tune(tmp_path / "b", 7, resume=True, autodiff="reverse").resumed_from == 6
 
 
 def _cliff_loss(theta, scene, key):
@@ -563,6 +568,31 @@ def test_cmaes_resume_reproduces_the_uninterrupted_run(tmp_path: pathlib.Path):
         np.testing.assert_array_equal(resumed.theta[n], straight.theta[n])
     other = _cma_tune(tmp_path / "c", 3, seed=SEED + 1)  # the seed matters
     assert other.history[0]["pop_loss"] != straight.history[0]["pop_loss"]
+
+
+def test_both_tuners_start_from_the_given_gains(tmp_path: pathlib.Path):
+    """TunerConfig.start: adam's first point and CMA-ES's initial mean (steps=0: the result
+    is the start); names not tuned or values outside the box raise; the config round-trips."""
+    start = {"C_m": 1.5, "K_max_ee": [1500.0, 1200.0, 300.0, 50.0, 50.0, 50.0]}
+    want = tuning.from_params(controller.make_params(**start), tuning.DEFAULT_NAMES)
+    for method in tuning.config.METHODS:
+        cfg = tuning.TunerConfig(names=tuning.DEFAULT_NAMES, method=method, steps=0, n_train=2,
+                                 start=start)  # fmt: skip
+        kw = (dict(population_value=tuning.make_population_value(_quadratic_loss))
+              if method == "cmaes" else
+              dict(value_and_grad=tuning.make_value_and_grad(_quadratic_loss)))  # fmt: skip
+        res = tuning.tune(cfg, tmp_path / method, progress=False, data=CMA_DATA, **kw)
+        for n in want:
+            np.testing.assert_allclose(res.theta[n], want[n], rtol=1e-6)
+        assert tuning.TunerConfig.from_json(cfg.to_json()) == cfg
+    adam = tuning.TunerConfig(names=tuning.DEFAULT_NAMES, steps=1, n_train=2, start=start)
+    vg = tuning.make_value_and_grad(_quadratic_loss)
+    res = tuning.tune(adam, tmp_path / "one", progress=False, value_and_grad=vg, data=CMA_DATA)
+    assert res.history[0]["params"]["C_m"] == pytest.approx(1.5, rel=1e-6)
+    with pytest.raises(tuning.TuningError, match="not tuned"):
+        tuning.TunerConfig(names=("C_m",), start={"gamma": 10.0}).validate()
+    with pytest.raises(tuning.TuningError):
+        tuning.TunerConfig(names=("C_m",), start={"C_m": 1e9}).validate()
 
 
 def test_cmaes_failed_candidate_is_ranked_last_not_averaged():

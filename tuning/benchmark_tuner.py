@@ -188,7 +188,9 @@ def _adam_runs(a, cfg, name, loss, data, theta0, key0, t_fwd, seeds) -> tuple[li
     deterministic estimator runs once) and its cost (compile, gradient time, ratio to the
     forward)."""
     scenes, keys = data
-    est = tuning.EstimatorConfig(name=name, samples=a.samples, sigma=a.sigma).validate()
+    est = tuning.EstimatorConfig(
+        name=name, samples=a.samples, sigma=a.sigma, autodiff=a.autodiff
+    ).validate()
     truncate = (a.truncate or None) if name == "truncated" else None
     c = dataclasses.replace(cfg, estimator=est, truncate_s=truncate).validate()
     if c.backprop_window_s != cfg.backprop_window_s:  # the truncated loop is another graph
@@ -371,7 +373,9 @@ def gradient_quality(a: argparse.Namespace) -> dict:
            "estimators": {}}  # fmt: skip
     key = jax.random.PRNGKey(a.seed)
     for name in a.gradient_quality.split(","):
-        est = tuning.EstimatorConfig(name=name, samples=a.samples, sigma=a.sigma).validate()
+        est = tuning.EstimatorConfig(
+            name=name, samples=a.samples, sigma=a.sigma, autodiff=a.autodiff
+        ).validate()
         window = (a.truncate or None) if name == "truncated" else None
         c = dataclasses.replace(cfg, estimator=est, truncate_s=window)
         per_env = tuning.make_env_value_and_grad(tuning.training_loss(c, base), est)
@@ -462,6 +466,8 @@ def main() -> None:
         help="estimators, e.g. first_order,truncated,randomized_smoothing,alpha_order",
     )
     ap.add_argument("--samples", type=int, default=4, help="K of the sampled estimators")
+    ap.add_argument("--autodiff", default="auto", choices=tuning.gradients.AUTODIFF,
+                    help="how adam's and --gradient-quality's first-order gradients are taken")  # fmt: skip
     ap.add_argument("--sigma", type=float, default=0.05, help="their log-space std")
     ap.add_argument("--seed", type=int, default=0, help="the sampled estimators' noise")
     ap.add_argument("--fd-step", default="0.1",

@@ -113,6 +113,9 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
                     "= --n-train: one pass, ~2x faster on 2 CPU cores)")  # fmt: skip
     ap.add_argument("--truncate", type=float, default=d.truncate_s,
                     help="truncated backprop window, s (0: full horizon)")  # fmt: skip
+    ap.add_argument("--start", type=pathlib.Path, default=None,
+                    help="start from another run's tuned gains (its summary.json or "
+                    "checkpoint/params.json) instead of Table I")  # fmt: skip
     ap.add_argument("--no-force-gains", action="store_true",
                     help="tune K_max, C_m, alpha, xi, gamma only (not K_p, K_i, delta_c)")  # fmt: skip
     ap.add_argument("--loss-config", type=pathlib.Path, help="JSON of LossConfig fields")
@@ -153,6 +156,7 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
         eval_contact=a.eval_contact,
         checkpoint=not a.no_checkpoint, env_batch=a.env_batch, truncate_s=a.truncate or None, loss=loss,
         n_heldout=a.n_heldout, heldout_seed=a.heldout_seed, eval_duration_s=a.eval_duration,
+        start=tuning.load_values(a.start) if a.start else None,
     ).validate()  # fmt: skip
     return cfg, a
 
@@ -173,7 +177,7 @@ def main() -> None:
         "machine": report.machine(),
         "train": {
             "method": cfg.method,
-            "autodiff": _autodiff_used(cfg, table1) if cfg.method == "adam" else None,
+            "autodiff": _autodiff_used(cfg, table1),
             "compile_s": res.compile_s,
             "wall_s": train_s,
             "step_wall_s": [h["wall_s"] for h in res.history],
@@ -212,7 +216,10 @@ def main() -> None:
           + (", heldout.png" if cfg.n_heldout else ""))  # fmt: skip
 
 
-def _autodiff_used(cfg: tuning.TunerConfig, params) -> str:
+def _autodiff_used(cfg: tuning.TunerConfig, params) -> str | None:
+    """How adam's first-order gradients were taken (None: no gradient taken)."""
+    if cfg.method != "adam" or cfg.estimator.name == "zeroth_order":
+        return None
     theta = tuning.from_params(params, cfg.names)
     n_params = sum(int(v.size) for v in theta.values())
     return tuning.gradients.resolve_autodiff(cfg.estimator.autodiff, n_params)

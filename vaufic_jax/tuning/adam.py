@@ -135,7 +135,7 @@ def tune_adam(
             training_loss(cfg, base), cfg.clip_factor, cfg.aggregate, cfg.estimator, cfg.env_batch
         )
     opt = optimizer(cfg)
-    theta = from_params(base, cfg.names)
+    theta = cfg.start_theta()
     search = _search_state(theta, opt.init(theta))
     step0, history = 0, []
     if resume and (ckpt / "state.npz").exists():

@@ -66,14 +66,16 @@ def load_checkpoint(
     ckpt_dir: pathlib.Path, cfg: TunerConfig, template: Any
 ) -> tuple[int, Theta, Any, list]:
     """(step, theta, state, history) of a checkpoint written with the same config (only
-    `steps` may differ); template: a state of the same structure (its leaves' dtypes kept)."""
+    `steps` and the estimator's `autodiff`, which gives the same gradient, may differ);
+    template: a state of the same structure (its leaves' dtypes kept)."""
     doc = json.loads((ckpt_dir / "params.json").read_text())
     saved = TunerConfig.from_json(doc["config"])
-    same = dataclasses.replace(saved, steps=cfg.steps) == dataclasses.replace(cfg, steps=cfg.steps)
+    est = dataclasses.replace(saved.estimator, autodiff=cfg.estimator.autodiff)
+    same = dataclasses.replace(saved, steps=cfg.steps, estimator=est) == cfg
     if not same:
         raise TuningError(
             f"checkpoint in {ckpt_dir} was written with another configuration "
-            f"({saved}); resume with the same settings (only --steps may change)"
+            f"({saved}); resume with the same settings (only --steps and --autodiff may change)"
         )
     with np.load(ckpt_dir / "state.npz") as z:
         theta = {n: jnp.asarray(z[f"theta/{n}"]) for n in cfg.names}

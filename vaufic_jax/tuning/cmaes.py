@@ -30,7 +30,7 @@ from vaufic_jax import controller, rollout
 from vaufic_jax.tuning.adam import best_entry, training_data, training_loss
 from vaufic_jax.tuning.checkpoint import load_checkpoint, save_checkpoint
 from vaufic_jax.tuning.config import TunerConfig, TuneResult
-from vaufic_jax.tuning.params import Theta, from_params, params_json, project, to_params
+from vaufic_jax.tuning.params import Theta, params_json, project, to_params
 
 
 def make_population_value(loss_fn: Callable) -> Callable:
@@ -98,7 +98,7 @@ def tune_cmaes(
     scenes, keys = data if data is not None else training_data(cfg, base)
     if population_value is None:
         population_value = make_population_value(training_loss(cfg, base))
-    theta0 = from_params(base, cfg.names)
+    theta0 = cfg.start_theta()
     es, es_params = make_strategy(cfg, theta0)
     key = jax.random.PRNGKey(cfg.seed)
     state = es.init(key, theta0, es_params)

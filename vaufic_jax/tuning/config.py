@@ -7,11 +7,19 @@ import dataclasses
 import math
 from typing import Any
 
+from vaufic_jax import controller
 from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.controller import ControllerParams
 from vaufic_jax.tuning.gradients import AGGREGATES, DEFAULT_TRUNCATE_S, EstimatorConfig
 from vaufic_jax.tuning.loss import LossConfig
-from vaufic_jax.tuning.params import DEFAULT_NAMES, FORCE_NAMES, Theta, TuningError, check_names
+from vaufic_jax.tuning.params import (
+    DEFAULT_NAMES,
+    FORCE_NAMES,
+    Theta,
+    TuningError,
+    check_names,
+    from_params,
+)  # fmt: skip
 from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 METHODS = ("adam", "cmaes")
@@ -50,6 +58,9 @@ class TunerConfig:
       (`gradients.make_env_value_and_grad`) and the held-out set: 1 holds one environment's
       tape in memory; the default 11 (= n_train) runs the batch in one pass, ~2x faster on 2
       CPU cores than one at a time (measured at 4: README, "Tuning the gains").
+    start: where the search starts, {name: value} for some of `names` (the rest at Table I;
+      None: Table I), e.g. another run's tuned gains (`--start FILE`): adam's first point,
+      CMA-ES's initial mean. The relative loss stays relative to Table I.
     bound_penalty: CMA-ES candidates are scored at their projection onto the box (as every
       theta is, `to_params`) plus bound_penalty * |theta - project(theta)|^2 [per log-unit^2],
       so the search distribution does not drift where the loss is flat.
@@ -84,9 +95,12 @@ class TunerConfig:
     n_heldout: int = 11
     heldout_seed: int = 1
     eval_duration_s: float = 20.0
+    start: dict[str, Any] | None = None
 
     def validate(self) -> TunerConfig:
         check_names(self.names)
+        if self.start is not None:
+            self.start_theta()  # raises on names not tuned or values outside the box
         self.loss.validate()
         self.estimator.validate()
         if self.method not in METHODS:
@@ -131,6 +145,13 @@ class TunerConfig:
         if self.estimator.name == "truncated" and self.truncate_s is None:
             return min(DEFAULT_TRUNCATE_S, self.duration_s)
         return self.truncate_s
+
+    def start_theta(self) -> Theta:
+        """theta (log space) of `start`: Table I where start is None or silent."""
+        start = self.start or {}
+        if extra := sorted(set(start) - set(self.names)):
+            raise TuningError(f"start sets {extra}, which are not tuned ({list(self.names)})")
+        return from_params(controller.make_params(**start), self.names)
 
     def population_size(self, n_dims: int) -> int:
         return self.population or default_population(n_dims)

@@ -3,7 +3,7 @@
 Estimators (one signature: `estimate(loss_fn, theta, key, cfg) -> Estimate`, loss_fn the
 loss of ONE environment, theta -> (value, aux); a value that is not finite marks a failed
 sample):
-    first_order           jax.value_and_grad through the whole horizon (1 rollout)
+    first_order           the exact gradient through the whole horizon (1 rollout)
     truncated             the same, through a loop whose backward pass is cut every
                           `truncate_s` (LoopConfig.truncate_steps); forward values unchanged
     randomized_smoothing  the mean first-order gradient over K copies theta + sigma w_i,
@@ -21,8 +21,8 @@ sample):
                           Bernstein bound on the zeroth-order mean's error at confidence
                           1 - delta; alpha = 0 where eps > gamma
 A first-order gradient (first_order, truncated, each sample of randomized_smoothing and
-alpha_order) is taken in reverse mode (the default) or forward mode
-(`EstimatorConfig.autodiff`, `value_and_grad`): the same number, at other costs.
+alpha_order) is taken in reverse or forward mode (`EstimatorConfig.autodiff`, "auto" by
+default: `resolve_autodiff`): the same number, at other costs.
 
 - Full horizon by default rather than truncated backpropagation (`TunerConfig.truncate_s`),
   because the gains act through slow state: cutting the whole carry every 0.5 s zeroes
@@ -71,9 +71,9 @@ from vaufic_jax.tuning.params import Theta, TuningError
 ESTIMATORS = ("first_order", "truncated", "randomized_smoothing", "zeroth_order", "alpha_order")
 SAMPLED = ("randomized_smoothing", "zeroth_order", "alpha_order")
 AUTODIFF = ("auto", "reverse", "forward")
-# "auto": forward mode up to this many parameters on a CPU, and on a GPU at any size
-# (measured, README "Cost of a gradient": on the 2-core CPU forward / reverse time was 0.47
-# at 4 parameters, 0.63 at 10, 2.1 at 23; on an H200 0.51 at 23).
+# "auto": forward mode up to this many parameters on a CPU, and on a GPU at any size: on the
+# 2-core CPU forward mode was the faster at 4 and 10 parameters and the slower at 23, on an
+# H200 the faster at 23 (README, "Cost of a gradient"); 12 lies between, not measured.
 FORWARD_MAX_PARAMS_CPU = 12
 DEFAULT_TRUNCATE_S = 3.0  # the `truncated` estimator's window when none is given
 
@@ -128,10 +128,7 @@ def value_and_grad(loss_fn: Callable, autodiff: str = "auto") -> Callable:
     "reverse": `jax.value_and_grad`, one backward pass whatever theta's size d.
     "forward": `jax.jacfwd`, d tangents pushed through the forward pass together, no tape:
     the same gradient (to float rounding), at a cost that grows with d.
-    "auto": `resolve_autodiff` at trace time. Measured on the training loop (README, "Cost of
-    a gradient"): forward mode is the cheaper for d <= 10 on the 2-core CPU and 2.1x the
-    dearer at the default d = 23; on an H200 it is 2x the faster at d = 23 (2.6x a forward
-    rollout against reverse mode's 5.2x)."""
+    "auto": `resolve_autodiff` at trace time (README, "Cost of a gradient")."""
 
     def f(theta):
         flat, unravel = ravel_pytree(theta)

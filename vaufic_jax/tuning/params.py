@@ -95,14 +95,19 @@ def params_json(params: ControllerParams, names: Sequence[str]) -> dict[str, Any
     return {n: np.asarray(getattr(params, n)).tolist() for n in names}
 
 
-def load_params(path: str | pathlib.Path) -> ControllerParams:
-    """Table I with the tuned values of a run: its `summary.json` ("tuned") or a
-    checkpoint's `params.json` ("params"); validated by `make_params`."""
+def load_values(path: str | pathlib.Path) -> dict[str, Any]:
+    """The tuned values {name: value} of a run: its `summary.json` ("tuned") or a
+    checkpoint's `params.json` ("params")."""
     doc = json.loads(pathlib.Path(path).read_text())
     values = doc.get("tuned", doc.get("params"))
     if not isinstance(values, dict):
         raise TuningError(f"{path} has neither 'tuned' (summary.json) nor 'params' (checkpoint)")
-    return controller.make_params(**values)
+    return values
+
+
+def load_params(path: str | pathlib.Path) -> ControllerParams:
+    """Table I with the tuned values of a run (`load_values`); validated by `make_params`."""
+    return controller.make_params(**load_values(path))
 
 
 def flatten_theta(theta: Theta) -> tuple[np.ndarray, Callable[[np.ndarray], Theta]]:
