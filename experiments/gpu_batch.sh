@@ -12,7 +12,8 @@
 #   bash experiments/gpu_batch.sh batch10k "$OUT/batch_10k"     # 10,000 curvatures, oracle vision
 #   bash experiments/gpu_batch.sh throughput "$OUT/bench"       # benchmark.py sweep + profile
 #   bash experiments/gpu_batch.sh trace "$OUT/trace"            # XLA profile of one batch run
-#   bash experiments/gpu_batch.sh tunecost "$OUT/tunecost"      # gradient vs forward cost
+#   bash experiments/gpu_batch.sh tunecost "$OUT/tunecost" [ARGS]  # gradient vs forward cost,
+#     e.g. --cost-n 11 --cost-duration 20 --env-batch 11 --cost-extra jacfwd:20:1:11 (forward mode)
 #   bash experiments/gpu_batch.sh tuners "$OUT/tuners" [ARGS]   # adam vs CMA-ES benchmark
 #   bash experiments/gpu_batch.sh tune DIR SECONDS [ARGS]       # optimize_gains.py, resumable
 # Each run prints its own wall time; batch10k's summary.json holds compile, run, device busy
