@@ -111,7 +111,7 @@ def child(
         ma.temp_size_in_bytes + ma.argument_size_in_bytes + ma.output_size_in_bytes
     ) / 1e9  # fmt: skip
     return {
-        "mode": mode, "n_params": sum(int(np.size(v)) for v in theta.values()),
+        "mode": mode, "n_params": tuning.flatten_theta(theta)[0].size,
         "n_envs": n, "duration_s": duration_s, "checkpoint": checkpoint,
         "contact": contact, "env_batch": env_batch,
         "compile_s": compile_s, "run_s": run_s, "env_steps_per_s": n * duration_s * 1e3 / run_s,

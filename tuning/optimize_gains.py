@@ -177,7 +177,7 @@ def main() -> None:
         "machine": report.machine(),
         "train": {
             "method": cfg.method,
-            "autodiff": _autodiff_used(cfg, table1),
+            "autodiff": _autodiff_used(cfg),
             "compile_s": res.compile_s,
             "wall_s": train_s,
             "step_wall_s": [h["wall_s"] for h in res.history],
@@ -216,12 +216,11 @@ def main() -> None:
           + (", heldout.png" if cfg.n_heldout else ""))  # fmt: skip
 
 
-def _autodiff_used(cfg: tuning.TunerConfig, params) -> str | None:
+def _autodiff_used(cfg: tuning.TunerConfig) -> str | None:
     """How adam's first-order gradients were taken (None: no gradient taken)."""
     if cfg.method != "adam" or cfg.estimator.name == "zeroth_order":
         return None
-    theta = tuning.from_params(params, cfg.names)
-    n_params = sum(int(v.size) for v in theta.values())
+    n_params = tuning.flatten_theta(cfg.start_theta())[0].size
     return tuning.gradients.resolve_autodiff(cfg.estimator.autodiff, n_params)
 
 

@@ -65,10 +65,10 @@ class LoopConfig:
     record_every: the trajectory keeps every n-th step (memory: 20 000 steps x batch).
     checkpoint: `jax.checkpoint` each step, so reverse mode stores one carry per step
       instead of every intermediate (needed for 20 s gradients; see tuning).
-    truncate_steps: gradients only (reverse or forward mode): cut the gradient through the loop state (physics,
-      controller, observer, vision) every n steps, i.e. truncated backpropagation through
-      time in windows of n steps (0: the full horizon). Forward values are unchanged. A
-      multiple of record_every.
+    truncate_steps: gradients only (reverse or forward mode): cut the gradient through the
+      loop state (physics, controller, observer, vision) every n steps, i.e. truncated
+      backpropagation through time in windows of n steps (0: the full horizon). Forward
+      values are unchanged. A multiple of record_every.
     """
 
     duration_s: float = static_field(default=20.0)

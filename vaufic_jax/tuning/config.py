@@ -19,7 +19,7 @@ from vaufic_jax.tuning.params import (
     TuningError,
     check_names,
     from_params,
-)  # fmt: skip
+)
 from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 METHODS = ("adam", "cmaes")
