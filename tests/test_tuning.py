@@ -607,6 +607,62 @@ def test_cmaes_failed_candidate_is_ranked_last_not_averaged():
     assert info["loss"].shape == (2, 2) and bool(np.all(info["ok"]))
 
 
+def _shifted_loss(offset):
+    """A fake contact model's loss: _quadratic_loss + offset, its terms the value."""
+
+    def loss(theta, scene, key):
+        val, (_, failed) = _quadratic_loss(theta, scene, key)
+        return val + offset, ({t: val + offset for t in tuning.LossConfig.TERMS}, failed)
+
+    return loss
+
+
+def test_contact_ensemble_loss_is_the_mean_over_models_and_fails_if_any_fails():
+    f = tuning.loss.ensemble_loss((_shifted_loss(0.0), _shifted_loss(2.0)), ("a", "b"), False)
+    theta = jax.tree.map(lambda v: v + 0.5, THETA0)
+    scene = (jnp.asarray(0.2), jnp.asarray(0.0))
+    value, (terms, failed) = f(theta, scene, None)
+    single = float(_quadratic_loss(theta, scene, None)[0])
+    assert float(value) == pytest.approx(single + 1.0, rel=1e-6) and not bool(failed)
+    assert float(terms["motion"]) == pytest.approx(single + 1.0, rel=1e-6)
+    assert float(terms["motion@b"]) - float(terms["motion@a"]) == pytest.approx(2.0, rel=1e-5)
+
+    def fails_under_b(theta, scene, key):
+        val, (tm, _) = _quadratic_loss(theta, scene, key)
+        return val, (tm, jnp.asarray(True))
+
+    g = tuning.loss.ensemble_loss((_shifted_loss(0.0), fails_under_b), ("a", "b"), False)
+    assert bool(g(theta, scene, None)[1][1])
+    # Relative: the scene carries one reference per model, each loss gets its own.
+    seen = []
+
+    def records(theta, scene, key):
+        seen.append(scene[1])
+        return _quadratic_loss(theta, scene[0], key)
+
+    rel = tuning.loss.ensemble_loss((records, records), ("a", "b"), True)
+    rel(theta, (scene, ("ref_a", "ref_b")), None)
+    assert seen == ["ref_a", "ref_b"]
+    with pytest.raises(tuning.TuningError, match="ensemble"):
+        tuning.loss.ensemble_loss((records,), ("a",), True)
+
+
+def test_contact_ensemble_config_is_cmaes_only_and_round_trips():
+    cfg = tuning.TunerConfig(method="cmaes", contact=("smooth", "mujoco"), train_exact=True)
+    assert cfg.validate().contacts == ("smooth", "mujoco")
+    assert tuning.TunerConfig.from_json(json.loads(json.dumps(cfg.to_json()))) == cfg
+    assert tuning.TunerConfig().contacts == ("smooth",)
+    for bad in (
+        dict(contact=("smooth", "mujoco")),  # adam
+        dict(train_exact=True),  # adam: reverse mode through the solver's iterations
+        dict(method="cmaes", contact=("smooth", "smooth")),
+        dict(method="cmaes", contact=()),
+        dict(method="cmaes", contact=("smooth", "rubber")),
+    ):
+        with pytest.raises(tuning.TuningError):
+            tuning.TunerConfig(**bad).validate()
+
+
 def test_cmaes_penalises_candidates_outside_the_box():
     theta = tuning.from_params(controller.make_params(), ("C_m",))
     lo, hi = tuning.log_bounds(("C_m",))
@@ -739,6 +795,37 @@ def test_forward_mode_gradient_through_the_loop_equals_reverse_mode(grad_setup, 
     for n in GRAD_NAMES:
         np.testing.assert_allclose(np.asarray(grad[n]), np.asarray(grad64[n]), rtol=1e-8,
                                    atol=1e-10 * float(np.max(np.abs(grad64[n]))))  # fmt: skip
+
+
+@pytest.mark.slow
+def test_cmaes_contact_ensemble_through_the_real_loop(tmp_path: pathlib.Path):
+    """One generation under the smooth and MuJoCo contact with the exact law: at Table I
+    each model's terms are its own reference (Table I under that model), the loss the mean
+    of the models' relative losses, and a generation counts candidates x curvatures x models
+    rollouts."""
+    cfg = tuning.TunerConfig(
+        method="cmaes", steps=1, n_train=2, duration_s=0.3, vision="oracle", population=3,
+        contact=("smooth", "mujoco"), train_exact=True, n_heldout=0,
+    )  # fmt: skip
+    scenes, keys = tuning.training_data(cfg)
+    refs = scenes[1]
+    assert len(refs) == 2 and float(refs[0]["impact"][0]) != float(refs[1]["impact"][0])
+    f = tuning.make_population_value(tuning.training_loss(cfg))
+    table1 = tuning.from_params(controller.make_params(), cfg.names)
+    loss, info = f(jax.tree.map(lambda v: v[None], table1), scenes, keys)
+    per_model = []
+    for c, ref in zip(cfg.contacts, refs, strict=True):
+        terms = {t: info["terms"][f"{t}@{c}"][0] for t in tuning.LossConfig.TERMS}
+        for t in tuning.LossConfig.TERMS:  # float32, batched differently: rounding only
+            np.testing.assert_allclose(terms[t], ref[t], rtol=1e-4, atol=1e-6, err_msg=f"{c} {t}")
+        scored = tuning.loss.relative_terms(terms, ref)
+        per_model.append(tuning.loss.weighted(scored, cfg.loss))
+    np.testing.assert_allclose(info["loss"][0], np.mean(per_model, axis=0), rtol=1e-5)
+    np.testing.assert_allclose(loss[0], np.mean(per_model), rtol=1e-5)
+    res = tuning.tune(cfg, tmp_path, progress=False, population_value=f, data=(scenes, keys))
+    assert res.history[0]["pop_n_ok"] == [2, 2, 2]
+    assert res.history[0]["rollouts"] == 3 * 2 * 2  # candidates x curvatures x models
+    assert {"impact@smooth", "impact@mujoco"} <= set(res.history[0]["terms"])
 
 
 @pytest.mark.slow

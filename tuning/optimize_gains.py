@@ -103,8 +103,12 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap.add_argument("--sigma0", type=float, default=d.sigma0, help="CMA-ES step, log space")
     ap.add_argument("--temperature", type=float, default=d.temperature, help="smooth-law width")
     ap.add_argument("--vision", default=d.vision, choices=IN_LOOP_MODES)
-    ap.add_argument("--contact", default=d.contact, choices=sorted(CONTACT_MODELS),
-                    help="training rollouts' contact model")  # fmt: skip
+    ap.add_argument("--contact", nargs="+", default=[d.contact], choices=sorted(CONTACT_MODELS),
+                    help="training rollouts' contact model; several (cmaes): each curvature "
+                    "under each, e.g. --contact smooth mujoco")  # fmt: skip
+    ap.add_argument("--train-exact", action="store_true",
+                    help="cmaes: train with the exact law and the scene's solver iterations "
+                    "(the evaluation's loop) instead of the smooth law and 1 iteration")  # fmt: skip
     ap.add_argument("--eval-contact", default=d.eval_contact, choices=sorted(CONTACT_MODELS),
                     help="held-out evaluation's contact model (default: the loop's)")  # fmt: skip
     ap.add_argument("--no-checkpoint", action="store_true", help="no jax.checkpoint per step")
@@ -152,8 +156,9 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
         backtrack=None if a.backtrack < 0 else a.backtrack, stratify=not a.no_stratify,
         aggregate=a.aggregate,
         clip_factor=a.clip_factor or None, estimator=est, seed=a.seed, population=a.population,
-        sigma0=a.sigma0, temperature=a.temperature, vision=a.vision, contact=a.contact,
-        eval_contact=a.eval_contact,
+        sigma0=a.sigma0, temperature=a.temperature, vision=a.vision,
+        contact=a.contact[0] if len(a.contact) == 1 else tuple(a.contact),
+        train_exact=a.train_exact, eval_contact=a.eval_contact,
         checkpoint=not a.no_checkpoint, env_batch=a.env_batch, truncate_s=a.truncate or None, loss=loss,
         n_heldout=a.n_heldout, heldout_seed=a.heldout_seed, eval_duration_s=a.eval_duration,
         start=tuning.load_values(a.start) if a.start else None,

@@ -40,9 +40,15 @@ from vaufic_jax import controller, rollout
 from vaufic_jax.tuning.checkpoint import load_checkpoint, save_checkpoint
 from vaufic_jax.tuning.config import TunerConfig, TuneResult
 from vaufic_jax.tuning.gradients import SAMPLED, make_value, make_value_and_grad
-from vaufic_jax.tuning.loss import make_loss_fn
+from vaufic_jax.tuning.loss import ensemble_loss, make_loss_fn
 from vaufic_jax.tuning.params import TuningError, from_params, params_json, project, to_params
-from vaufic_jax.tuning.problem import scenes_from_seed, train_config, train_model
+from vaufic_jax.tuning.problem import (
+    eval_config,
+    eval_model,
+    scenes_from_seed,
+    train_config,
+    train_model,
+)
 
 
 def optimizer(cfg: TunerConfig) -> optax.GradientTransformation:
@@ -68,13 +74,23 @@ def _search_state(theta, opt_state, loss=np.inf) -> dict:
 
 
 def training_loss(cfg: TunerConfig, base: controller.ControllerParams | None = None):
-    """The training loss of `cfg` for one environment (`loss.make_loss_fn`)."""
+    """The training loss of `cfg` for one environment (`loss.make_loss_fn`; under several
+    contact models `loss.ensemble_loss`)."""
     base = controller.make_params() if base is None else base
-    config = train_config(
-        cfg.duration_s, cfg.temperature, cfg.vision, cfg.checkpoint, cfg.backprop_window_s,
-        cfg.contact,
-    )  # fmt: skip
-    return make_loss_fn(train_model(), config, cfg.loss, base)
+    fns = tuple(_contact_loss(cfg, c, base) for c in cfg.contacts)
+    return fns[0] if len(fns) == 1 else ensemble_loss(fns, cfg.contacts, cfg.loss.relative)
+
+
+def _contact_loss(cfg: TunerConfig, contact: str, base: controller.ControllerParams):
+    if cfg.train_exact:  # the evaluation's loop (CMA-ES needs no gradient)
+        model, config = eval_model(), eval_config(cfg.duration_s, cfg.vision, contact)
+    else:
+        model = train_model()
+        config = train_config(
+            cfg.duration_s, cfg.temperature, cfg.vision, cfg.checkpoint, cfg.backprop_window_s,
+            contact,
+        )  # fmt: skip
+    return make_loss_fn(model, config, cfg.loss, base)
 
 
 def training_data(
@@ -90,10 +106,17 @@ def with_reference(
     cfg: TunerConfig, scenes: Any, keys: jax.Array, base: controller.ControllerParams | None = None
 ) -> Any:
     """scenes, or (scenes, Table I's absolute terms on them under cfg's training loop) for
-    the relative loss (`loss.relative_terms`): one forward pass of the batch."""
+    the relative loss (`loss.relative_terms`): one forward pass of the batch (per contact
+    model of an ensemble: (scenes, (terms per model)))."""
     if not cfg.loss.relative:
         return scenes
     base = controller.make_params() if base is None else base
+    if len(cfg.contacts) > 1:  # Table I's terms under each model (`loss.ensemble_loss`)
+        refs = tuple(
+            with_reference(dataclasses.replace(cfg, contact=c), scenes, keys, base)[1]
+            for c in cfg.contacts
+        )
+        return scenes, refs
     absolute = dataclasses.replace(cfg, loss=dataclasses.replace(cfg.loss, relative=False))
     value = make_value(training_loss(absolute, base), cfg.env_batch)
     _, info = value(from_params(base, cfg.names), scenes, keys)

@@ -5,7 +5,9 @@ through one vmapped call of the loop per generation.
     vmap of the training loop  ->  fitness_i  ->  tell (jit)
 
 Same objective as the gradient tuner (`adam.training_loss`: smooth law, 1 solver
-iteration, the same training curvatures and noise keys). CMA-ES samples in the unbounded
+iteration, the same training curvatures and noise keys), or what only a gradient-free tuner
+can train on: the evaluation's loop (`TunerConfig.train_exact`) and an ensemble of contact
+models (`TunerConfig.contact` a tuple: every curvature under each, one call of the loop). CMA-ES samples in the unbounded
 log space; a candidate is scored at its projection onto the box (`params.to_params`, as
 every theta is) plus `bound_penalty` |theta - project(theta)|^2, the penalty keeping the
 search distribution near the box where the projected loss is flat. A candidate for which
@@ -154,7 +156,8 @@ def tune_cmaes(
                 "bound_violation": np.asarray(violation).tolist(),
                 "sigma": float(state.std),
                 "params": params_json(to_params(best_theta, base), cfg.names),
-                "rollouts": (history[-1]["rollouts"] if history else 0) + int(ok.size),
+                "rollouts": (history[-1]["rollouts"] if history else 0)
+                + int(ok.size) * len(cfg.contacts),
                 "wall_s": wall,
             }
         )

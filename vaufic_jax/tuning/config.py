@@ -58,6 +58,16 @@ class TunerConfig:
       (`gradients.make_env_value_and_grad`) and the held-out set: 1 holds one environment's
       tape in memory; the default 11 (= n_train) runs the batch in one pass, ~2x faster on 2
       CPU cores than one at a time (measured at 4: README, "Tuning the gains").
+    contact: the training rollouts' contact model, or a tuple of them (an ensemble): each
+      training curvature rolled out under each model, the loss the mean over all (curvature,
+      model) pairs, each relative to Table I under its own model (`loss.ensemble_loss`). For
+      gains that must hold under MuJoCo's contact as well as the smooth one (issue 13,
+      point 4: gains tuned on the smooth contact alone made the settled force under MuJoCo's
+      worse, README "Tuning the gains"). CMA-ES only: the gradient through MuJoCo's
+      height-field contact is chaotic (docs/gradients.md).
+    train_exact: CMA-ES only: train with the evaluation's loop (the exact law, the scene's
+      solver iterations) instead of the smooth law and one solver iteration, which only a
+      gradient needs. Under MuJoCo's contact the two differ (docs/tuning.md, session 10).
     start: where the search starts, {name: value} for some of `names` (the rest at Table I;
       None: Table I), e.g. another run's tuned gains (`--start FILE`): adam's first point,
       CMA-ES's initial mean. The relative loss stays relative to Table I.
@@ -80,7 +90,8 @@ class TunerConfig:
     clip_factor: float | None = 3.0  # aggregate="clip": x the batch median norm
     temperature: float = 0.05  # smooth-law width
     vision: str = "jax"
-    contact: str = "smooth"  # training rollouts' contact model (vaufic_jax.contact)
+    contact: str | tuple[str, ...] = "smooth"  # training contact model(s) (vaufic_jax.contact)
+    train_exact: bool = False
     eval_contact: str | None = None  # held-out evaluation's (None: the loop's default)
     checkpoint: bool = True
     env_batch: int = 11
@@ -130,14 +141,27 @@ class TunerConfig:
             raise TuningError("learning_rate, temperature and duration_s must be > 0")
         if self.vision not in IN_LOOP_MODES:
             raise TuningError(f"vision must be one of {IN_LOOP_MODES}, got {self.vision!r}")
-        for c in (self.contact, self.eval_contact):
+        for c in (*self.contacts, self.eval_contact):
             if c is not None and c not in CONTACT_MODELS:
                 raise TuningError(f"contact must be one of {sorted(CONTACT_MODELS)}, got {c!r}")
+        if not self.contacts or len(set(self.contacts)) != len(self.contacts):
+            raise TuningError(f"contact needs distinct models, got {self.contact!r}")
+        if self.method != "cmaes" and (len(self.contacts) > 1 or self.train_exact):
+            raise TuningError(
+                "a contact ensemble and train_exact are for method='cmaes': the gradient "
+                "through MuJoCo's contact is chaotic and reverse mode cannot go through the "
+                "solver's iterations (docs/gradients.md)"
+            )
         if self.population < 0 or self.population == 1:
             raise TuningError(f"population must be 0 (default) or >= 2, got {self.population}")
         if not (self.sigma0 > 0 and self.bound_penalty >= 0):
             raise TuningError("sigma0 must be > 0 and bound_penalty >= 0")
         return self
+
+    @property
+    def contacts(self) -> tuple[str, ...]:
+        """The training contact models, as a tuple (one for a single model)."""
+        return (self.contact,) if isinstance(self.contact, str) else tuple(self.contact)
 
     @property
     def backprop_window_s(self) -> float | None:
@@ -169,6 +193,8 @@ class TunerConfig:
         d.setdefault("backtrack", None)
         d.setdefault("stratify", False)
         d["names"] = tuple(d["names"])
+        if isinstance(d.get("contact"), list):
+            d["contact"] = tuple(d["contact"])
         d["loss"] = LossConfig.from_dict(d["loss"])
         if "estimator" in d:
             d["estimator"] = EstimatorConfig.from_dict(d["estimator"])

@@ -25,7 +25,12 @@ from vaufic_jax.reference.loop import reference_rollout_like
 from vaufic_jax.tuning.config import TunerConfig
 from vaufic_jax.tuning.loss import LossConfig, loss_terms, relative_terms, weighted
 from vaufic_jax.tuning.params import TuningError
-from vaufic_jax.tuning.problem import eval_config, make_rollout_batch, scenes_from_seed
+from vaufic_jax.tuning.problem import (
+    eval_config,
+    eval_model,
+    make_rollout_batch,
+    scenes_from_seed,
+)
 
 
 def _scalar_metrics(m: dict[str, Any]) -> dict[str, float]:
@@ -152,9 +157,7 @@ def heldout(
         def run(params: ControllerParams) -> dict[str, Any]:
             return evaluate_reference(params, scenes, config, cfg.loss)
     else:
-        fn = make_rollout_batch(
-            rollout.put_model(robot.load_model()), config, env_batch=cfg.env_batch
-        )
+        fn = make_rollout_batch(eval_model(), config, env_batch=cfg.env_batch)
         t0 = time.perf_counter()
         compiled = fn.lower(next(iter(candidates.values())), scenes, keys).compile()
         compile_s = time.perf_counter() - t0

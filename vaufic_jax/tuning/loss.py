@@ -261,3 +261,31 @@ def make_loss_fn(
         return weighted(scored, loss_cfg), (terms, traj.failed)
 
     return loss
+
+
+def ensemble_loss(
+    loss_fns: tuple[Callable, ...], contacts: tuple[str, ...], relative: bool
+) -> Callable[[Theta, Any, jax.Array], tuple[jax.Array, tuple]]:
+    """One environment's loss under several contact models (`TunerConfig.contact` a tuple):
+    the mean of `loss_fns` (one per model, `make_loss_fn`), each its own rollout of the same
+    scene and noise key. With a relative loss the scene is (scene, (Table I's terms under
+    each model)), each model's terms relative to Table I under that model. failed: any
+    model's rollout failed. terms: each term's mean over the models, and `term@model`."""
+    if len(loss_fns) != len(contacts) or len(contacts) < 2:
+        raise TuningError(f"an ensemble needs >= 2 loss functions, one per contact: {contacts}")
+
+    def loss(theta, scene, key):
+        if relative:
+            scene, refs = scene
+            scenes = [(scene, ref) for ref in refs]
+        else:
+            scenes = [scene] * len(contacts)
+        outs = [f(theta, s, key) for f, s in zip(loss_fns, scenes, strict=True)]
+        value = sum(v for v, _ in outs) / len(outs)
+        failed = jnp.any(jnp.stack([fl for _, (_, fl) in outs]))
+        terms = {t: sum(tm[t] for _, (tm, _) in outs) / len(outs) for t in LossConfig.TERMS}
+        for c, (_, (tm, _)) in zip(contacts, outs, strict=True):
+            terms.update({f"{t}@{c}": tm[t] for t in LossConfig.TERMS})
+        return value, (terms, failed)
+
+    return loss

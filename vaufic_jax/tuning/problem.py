@@ -141,6 +141,11 @@ def train_model() -> Any:
     return rollout.put_model(robot.load_model(solver_iterations=1))
 
 
+def eval_model() -> Any:
+    """MJX model for evaluation: the scene's solver iterations."""
+    return rollout.put_model(robot.load_model())
+
+
 def eval_config(
     duration_s: float = 20.0, vision: str = "jax", contact: str | None = None
 ) -> rollout.LoopConfig:
