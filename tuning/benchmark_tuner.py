@@ -102,7 +102,9 @@ def child(
         est = tuning.EstimatorConfig(autodiff=autodiff)
         f = tuning.make_value_and_grad(loss, env_batch=env_batch, estimator=est)
     t0 = time.perf_counter()
-    compiled = f.lower(theta, scenes, keys).compile()
+    lowered = f.lower(theta, scenes, keys)  # trace and lower: the HLO module
+    rss_lower = _rss_gb()
+    compiled = lowered.compile()
     compile_s = time.perf_counter() - t0
     rss_compile = _rss_gb()
     out, run_s = _timed(compiled, theta, scenes, keys)
@@ -115,7 +117,8 @@ def child(
         "n_envs": n, "duration_s": duration_s, "checkpoint": checkpoint,
         "contact": contact, "env_batch": env_batch,
         "compile_s": compile_s, "run_s": run_s, "env_steps_per_s": n * duration_s * 1e3 / run_s,
-        "rss_before_compile_gb": rss0, "rss_peak_after_compile_gb": rss_compile,
+        "rss_before_compile_gb": rss0, "rss_peak_after_lowering_gb": rss_lower,
+        "rss_peak_after_compile_gb": rss_compile,
         "rss_peak_gb": _rss_gb(), "xla_buffers_gb": buffers,
         "loss": float(out[0]), "ok": np.asarray(out[-1]["ok"]).tolist(),
     }  # fmt: skip
