@@ -64,7 +64,7 @@ class TunerConfig:
       gains that must hold under MuJoCo's contact as well as the smooth one (issue 13,
       point 4: gains tuned on the smooth contact alone made the settled force under MuJoCo's
       worse, README "Tuning the gains"). CMA-ES only: the gradient through MuJoCo's
-      height-field contact is chaotic (docs/gradients.md).
+      height-field contact is chaotic (docs/contact.md).
     train_exact: CMA-ES only: train with the evaluation's loop (the exact law, the scene's
       solver iterations) instead of the smooth law and one solver iteration, which only a
       gradient needs. Under MuJoCo's contact the two differ (docs/tuning.md, session 10).
@@ -150,7 +150,7 @@ class TunerConfig:
             raise TuningError(
                 "a contact ensemble and train_exact are for method='cmaes': the gradient "
                 "through MuJoCo's contact is chaotic and reverse mode cannot go through the "
-                "solver's iterations (docs/gradients.md)"
+                "solver's iterations (docs/contact.md, vaufic_jax.tuning.problem)"
             )
         if self.population < 0 or self.population == 1:
             raise TuningError(f"population must be 0 (default) or >= 2, got {self.population}")

@@ -3,11 +3,14 @@
 - Law: the smooth surrogate (`Smoothing(enabled=True, temperature)`) during training; the
   exact law for every evaluation. Physics: `solver_iterations=1` during training (MJX's
   solver iterates in a `while_loop`, which reverse mode cannot go through); the scene's
-  normal iterations for evaluation.
+  normal iterations for evaluation (`eval_model`), and for CMA-ES's training with
+  `TunerConfig.train_exact`, the exact law too.
 - Contact: training rolls out with `TunerConfig.contact` ("smooth" by default: the
   differentiable pad-surface penalty contact of `vaufic_jax.contact`, no MJX collision in
-  the graph); held-out evaluation with `TunerConfig.eval_contact` (None: the loop's
-  default), "mujoco" to judge the tuned gains under the contact they were not trained on.
+  the graph), or each curvature under each of several (CMA-ES's contact ensemble,
+  `loss.ensemble_loss`); held-out evaluation with `TunerConfig.eval_contact` (None: the
+  loop's default), "mujoco" to judge the tuned gains under the contact they were not
+  trained on.
 - Horizon: 20 s of simulated time per training rollout by default (`TunerConfig`), as in
   evaluation. With Table I's rho_align(0) = 0 and rho_min = 0.001, rho_align rises
   logistically and the tool does not wipe for the first ~5 s: on two training curvatures
