@@ -23,10 +23,11 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 import jax
 import numpy as np
 
-from vaufic_jax import controller, report, robot, rollout, tuning
+from vaufic_jax import controller, report, rollout, tuning
 from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.controller import ControllerOptions, Smoothing
 from vaufic_jax.tuning.loss import make_loss_fn
+from vaufic_jax.tuning.problem import eval_model
 
 
 def main() -> None:
@@ -44,18 +45,16 @@ def main() -> None:
     absolute = tuning.LossConfig()  # the terms are the same in either form
     out = {"kinds": list(kinds), "duration_s": a.duration, "contact": a.contact,
            "machine": report.machine()}  # fmt: skip
-    for name, iterations, opts in [
-        ("training_loop", 1, smooth),
-        ("exact_law_1_iteration", 1, ControllerOptions()),
-        ("exact_law_scene_iterations", None, ControllerOptions()),
+    for name, model, opts in [
+        ("training_loop", tuning.train_model(), smooth),  # 1 solver iteration
+        ("exact_law_1_iteration", tuning.train_model(), ControllerOptions()),
+        ("exact_law_scene_iterations", eval_model(), ControllerOptions()),
     ]:
         config = rollout.LoopConfig(
             duration_s=a.duration, vision=cfg.vision, options=opts, contact=a.contact
         )
-        model = rollout.put_model(robot.load_model(solver_iterations=iterations))
         loss = make_loss_fn(model, config.validate(), absolute, base)
-        f = tuning.make_value(loss, cfg.env_batch)
-        jax.block_until_ready(f(theta, scenes, keys))  # compile
+        f = tuning.make_value(loss, cfg.env_batch).lower(theta, scenes, keys).compile()
         t0 = time.perf_counter()
         _, info = jax.block_until_ready(f(theta, scenes, keys))
         out[f"{name}_run_s"] = time.perf_counter() - t0

@@ -7,8 +7,8 @@ through one vmapped call of the loop per generation.
 Same objective as the gradient tuner (`adam.training_loss`: smooth law, 1 solver
 iteration, the same training curvatures and noise keys), or what only a gradient-free tuner
 can train on: the evaluation's loop (`TunerConfig.train_exact`) and an ensemble of contact
-models (`TunerConfig.contact` a tuple: every curvature under each, one call of the loop). CMA-ES samples in the unbounded
-log space; a candidate is scored at its projection onto the box (`params.to_params`, as
+models (`TunerConfig.contact` a tuple: every curvature under each, one call of the loop).
+CMA-ES samples in the unbounded log space; a candidate is scored at its projection onto the box (`params.to_params`, as
 every theta is) plus `bound_penalty` |theta - project(theta)|^2, the penalty keeping the
 search distribution near the box where the projected loss is flat. A candidate for which
 any curvature fails (NaN / blow-up) gets fitness NaN, which evosax ranks last (a failure
