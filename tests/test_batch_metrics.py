@@ -239,3 +239,24 @@ def test_success_reasons_flag_each_violation(edit, reason):
     if reason == "ok_contact_held":
         assert row["ok_first_contact"]
         assert row["contact_loss_fraction"] == pytest.approx(2 / 15)
+
+
+def test_force_error_bands_split_a_slow_and_a_fast_sine():
+    """0.5 Hz (amplitude 1 N) + 30 Hz (3 N) at 1 kHz over 20 s: each band's RMS is its sine's
+    A / sqrt(2) times the 0.201 s boxcar's gain at that frequency (slow) or one minus it
+    (fast), to the window's shrinking ends (0.1 s of 20 s) and the other sine's leak."""
+    dt, L = 1e-3, 201  # samples in the centred window of 0.2 s
+    t = np.arange(20_000) * dt
+    f1, f2, a, b = 0.5, 30.0, 1.0, 3.0
+    e = a * np.sin(2 * np.pi * f1 * t) + b * np.sin(2 * np.pi * f2 * t)
+    gain = lambda f: abs(np.sin(np.pi * f * L * dt) / (L * np.sin(np.pi * f * dt)))  # noqa: E731
+    mask = t >= 0.5
+    bands = metrics.force_error_bands(e, mask, dt)
+    np.testing.assert_allclose(bands["slow_rms_n"], a / np.sqrt(2) * gain(f1), rtol=1e-2)
+    fast = np.hypot(a * (1 - gain(f1)), b * (1 - gain(f2))) / np.sqrt(2)
+    np.testing.assert_allclose(bands["fast_rms_n"], fast, rtol=1e-2)
+    np.testing.assert_allclose(bands["total_rms_n"], np.hypot(a, b) / np.sqrt(2), rtol=1e-2)
+    assert bands["peak_hz"] == pytest.approx(f2, abs=0.1)
+    assert math.isnan(metrics.force_error_bands(e, np.zeros_like(mask), dt)["slow_rms_n"])
+    with pytest.raises(ValueError, match="contiguous"):
+        metrics.force_error_bands(e, mask & (t < 5.0) | (t > 6.0), dt)

@@ -109,6 +109,48 @@ def trajectory_metrics(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
     }
 
 
+FORCE_BAND_WINDOW_S = 0.2  # the slow band's centred moving mean: first null at 5 Hz
+
+
+def force_error_bands(
+    f_err_n: np.ndarray, mask: np.ndarray, dt_s: float, window_s: float = FORCE_BAND_WINDOW_S
+) -> dict[str, float]:
+    """A force error (n,) [N] over the contiguous samples `mask` (n,) split into bands.
+
+    slow_rms_n: RMS of the error's centred moving mean over `window_s` (a boxcar: its first
+      null at 1 / window_s, 5 Hz for 0.2 s; the window shrinks at the segment's ends), the
+      part a force controller tracks: the policy's force and the surface under the tool
+      change on the scale of seconds (the circle at 2 rad/s: 0.3 Hz).
+    fast_rms_n: RMS of the rest (error - moving mean), the chatter; total_rms_n**2 is about
+      the sum of the two squares (the bands are nearly orthogonal).
+    peak_hz: the frequency of the error spectrum's largest bin above 0 Hz.
+    The samples must be at the physics rate (`LoopConfig.record_every = 1`): point samples
+    at 100 Hz alias the height-field contact's chatter into the slow band (measured,
+    docs/contact.md "Sliding chatter": 0.38 N from 100 Hz samples where 1 kHz gives 0.21 N).
+    """
+    idx = np.flatnonzero(mask)
+    if idx.size < 2:
+        nan = float("nan")
+        return {"total_rms_n": nan, "slow_rms_n": nan, "fast_rms_n": nan, "peak_hz": nan}
+    if np.any(np.diff(idx) != 1):
+        raise ValueError("force_error_bands needs one contiguous segment of samples")
+    e = np.asarray(f_err_n, float)[idx]
+    half = max(round(window_s / dt_s) // 2, 0)
+    c = np.concatenate([[0.0], np.cumsum(e)])
+    i = np.arange(e.size)
+    lo, hi = np.maximum(i - half, 0), np.minimum(i + half + 1, e.size)
+    slow = (c[hi] - c[lo]) / (hi - lo)
+    power = np.abs(np.fft.rfft(e)) ** 2
+    freq = np.fft.rfftfreq(e.size, dt_s)
+    rms = lambda x: float(np.sqrt(np.mean(x**2)))  # noqa: E731
+    return {
+        "total_rms_n": rms(e),
+        "slow_rms_n": rms(slow),
+        "fast_rms_n": rms(e - slow),
+        "peak_hz": float(freq[1 + np.argmax(power[1:])]) if e.size > 2 else float("nan"),
+    }
+
+
 # ----------------------------------------------------------------------------------------------
 # One set of flat metric names, and the same metrics computed on the device
 #
