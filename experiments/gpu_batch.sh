@@ -16,7 +16,8 @@
 #     e.g. --cost-n 11 --cost-duration 20 --env-batch 11 --cost-extra jacfwd:20:1:11 (forward mode)
 #   bash experiments/gpu_batch.sh tuners "$OUT/tuners" [ARGS]   # adam vs CMA-ES benchmark
 #   bash experiments/gpu_batch.sh tune DIR SECONDS [ARGS]       # optimize_gains.py, resumable,
-#     e.g. --method cmaes --contact smooth mujoco --train-exact (the contact ensemble)
+#     e.g. --method cmaes --contact smooth mujoco --train-exact (the contact ensemble), with
+#     --tune-damping for the tangential damping that the MuJoCo contact's chatter needs
 # Each run prints its own wall time; batch10k's summary.json holds compile, run, device busy
 # and idle times and both rates (end to end, and on the device).
 set -euo pipefail

@@ -60,7 +60,7 @@ def test_transform_round_trip_all_tunables():
     for n in names:
         np.testing.assert_allclose(getattr(back, n), getattr(base, n), rtol=ROUND_TRIP_RTOL)
     # untouched fields are the base's
-    np.testing.assert_array_equal(back.damping_ratio, base.damping_ratio)
+    np.testing.assert_array_equal(back.rho_min, base.rho_min)
 
 
 def test_transform_clips_to_bounds_and_projects():
@@ -87,7 +87,7 @@ def test_transform_clips_to_bounds_and_projects():
 
 def test_bad_names_and_out_of_bounds_values_raise():
     with pytest.raises(tuning.TuningError, match="tunable names"):
-        tuning.check_names(("C_m", "damping_ratio"))
+        tuning.check_names(("C_m", "rho_min"))
     with pytest.raises(tuning.TuningError, match="tunable names"):
         tuning.check_names(("C_m", "C_m"))
     with pytest.raises(tuning.TuningError, match="outside the tuner's bounds"):
@@ -104,6 +104,7 @@ def test_bounds_are_physical():
     assert tuning.BOUNDS["C_m"] == (0.1, 10.0)
     for n in ("alpha", "xi", "gamma"):
         assert tuning.BOUNDS[n] == (1e-3, 100.0)
+    assert tuning.BOUNDS["damping_ratio"] == (0.1, 10.0)
     # Table I lies inside the box
     tuning.from_params(controller.make_params(), tuple(tuning.BOUNDS))
 
@@ -861,6 +862,13 @@ def test_optimize_gains_quick_defaults_and_overrides():
     )
     assert cfg == tuning.TunerConfig(
         method="cmaes", estimator=tuning.EstimatorConfig(name="alpha_order")
+    )
+    cfg, _ = mod.parse_config(["--out", "/tmp/x", "--tune-damping", "--no-force-gains"])
+    assert cfg.names == tuning.DEFAULT_NAMES + tuning.DAMPING_NAMES
+    # a start without damping ratios (an earlier run's gains) starts them at Table I
+    cfg = tuning.TunerConfig(names=cfg.names, start={"C_m": 1.5})
+    np.testing.assert_allclose(
+        np.exp(cfg.start_theta()["damping_ratio"]), controller.TABLE_I["damping_ratio"], rtol=1e-6
     )
 
 

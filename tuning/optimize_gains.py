@@ -122,6 +122,9 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
                     "checkpoint/params.json) instead of Table I")  # fmt: skip
     ap.add_argument("--no-force-gains", action="store_true",
                     help="tune K_max, C_m, alpha, xi, gamma only (not K_p, K_i, delta_c)")  # fmt: skip
+    ap.add_argument("--tune-damping", action="store_true",
+                    help="also tune the damping ratios (6,): the tangential ones damp the "
+                    "pad's sliding chatter under MuJoCo's contact (docs/contact.md)")  # fmt: skip
     ap.add_argument("--loss-config", type=pathlib.Path, help="JSON of LossConfig fields")
     ap.add_argument("--weights", default="", help='e.g. "force=1,motion=0.02,contact=5"')
     ap.add_argument("--absolute", action="store_true",
@@ -146,6 +149,7 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
         loss = tuning.LossConfig.from_dict(json.loads(a.loss_config.read_text()))
     loss = loss.with_overrides(a.weights)
     names = tuning.DEFAULT_NAMES + (() if a.no_force_gains else tuning.FORCE_NAMES)
+    names += tuning.DAMPING_NAMES if a.tune_damping else ()
     est = tuning.EstimatorConfig(
         name=a.estimator, samples=a.samples, sigma=a.smoothing_sigma, bias_tol=a.bias_tol,
         autodiff=a.autodiff,

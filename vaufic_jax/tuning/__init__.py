@@ -59,6 +59,7 @@ from vaufic_jax.tuning.loss import (
 )
 from vaufic_jax.tuning.params import (
     BOUNDS,
+    DAMPING_NAMES,
     DEFAULT_NAMES,
     FORCE_NAMES,
     Theta,
@@ -85,6 +86,7 @@ from vaufic_jax.tuning.tuners import tune
 __all__ = [
     "AGGREGATES",
     "BOUNDS",
+    "DAMPING_NAMES",
     "DEFAULT_NAMES",
     "ESTIMATORS",
     "ESTIMATOR_FNS",

@@ -3,9 +3,13 @@
     theta (name -> log(value))  --to_params-->  ControllerParams (Table I elsewhere)
 
 `K_max_ee` (6,), `C_m`, `alpha`, `xi`, `gamma` (`DEFAULT_NAMES`) and `K_p`, `K_i` (6,),
-`delta_c` (`FORCE_NAMES`); the tuner takes both by default (`TunerConfig.names`). All are positive, so every tuner works on theta = log(value), clipped in log space
-to `BOUNDS` (physical ranges: translational stiffness 50-5000 N/m, z 1-500 N/m, rotational
-10-1000 N m/rad, ...). Outside a bound the clip's gradient is 0, so the gradient tuner
+`delta_c` (`FORCE_NAMES`); the tuner takes both by default (`TunerConfig.names`).
+`damping_ratio` (6,) (`DAMPING_NAMES`: opt-in, `optimize_gains.py --tune-damping`) is
+Table I's damping coefficient; its tangential (x, y) entries damp the pad's sliding chatter
+under MuJoCo's height-field contact (docs/contact.md, "Sliding chatter"). All are positive,
+so every tuner works on theta = log(value), clipped in log space to `BOUNDS` (physical
+ranges: translational stiffness 50-5000 N/m, z 1-500 N/m, rotational 10-1000 N m/rad,
+damping ratios 0.1-10, ...). Outside a bound the clip's gradient is 0, so the gradient tuner
 projects theta back onto its box after every update, and CMA-ES samples in the unbounded
 log space and is scored at the projected point (the same `to_params`). `to_params` writes
 exp(theta) into a validated `make_params()` base with `.replace` inside jit. Inactive
@@ -44,9 +48,11 @@ BOUNDS: dict[str, tuple[Any, Any]] = {
     "K_p": (1e-2, 10.0),  # force P gain [-]
     "K_i": (1e-2, 10.0),  # force I gain [1/s]
     "delta_c": (5e-3, 0.2),  # contact-loss margin [m]
+    "damping_ratio": (0.1, 10.0),  # Table I's "damping coefficient" per axis [-]
 }
 DEFAULT_NAMES = ("K_max_ee", "C_m", "alpha", "xi", "gamma")
 FORCE_NAMES = ("K_p", "K_i", "delta_c")
+DAMPING_NAMES = ("damping_ratio",)
 
 Theta = dict[str, jax.Array]  # name -> log(value), shape () or (6,)
 
