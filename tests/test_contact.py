@@ -11,6 +11,10 @@ import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
 # isort: split
 
 import dataclasses
+import json
+import pathlib
+import subprocess
+import sys
 
 import jax
 import jax.numpy as jnp
@@ -416,3 +420,33 @@ def test_jax_and_numpy_models_agree_deep_in_a_steps_wall():
         np.testing.assert_allclose(
             w_jx, w_np, rtol=LAW_RTOL, atol=LAW_RTOL * (1 + np.abs(w_np).max())
         )
+
+
+CHATTER = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "chatter.py"
+
+
+def test_chatter_cli_rejects_bad_damping_and_gains(tmp_path):
+    for bad in (["--vary", "damping_ratio@7=3"], ["--vary", "nope=1"], ["--gains", "nofile"]):
+        cmd = [sys.executable, str(CHATTER), "--out", str(tmp_path), *bad]
+        proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+        assert proc.returncode != 0 and "NAME" in proc.stderr, proc.stderr[-2000:]
+
+
+@pytest.mark.slow
+def test_chatter_cli_splits_each_candidates_force_error(tmp_path):
+    """experiments/chatter.py on one curvature: Table I and its damped variant, each env's
+    bands and the files; the bands' squares add up to the total's (nearly orthogonal)."""
+    cmd = [sys.executable, str(CHATTER), "--out", str(tmp_path), "--n", "1", "--duration",
+           "1.5", "--contact", "smooth", "--vary", "damping_ratio@01=5"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    doc = json.loads((tmp_path / "chatter.json").read_text())
+    assert list(doc["candidates"]) == ["table1", "table1+damping_ratio@01=5"]
+    for c in doc["candidates"].values():
+        (row,) = c["per_env"]
+        assert not row["failed"]
+        total, slow, fast = (row[f"true_{b}_rms_n"] for b in ("total", "slow", "fast"))
+        assert 0 < slow <= total and fast > 0
+        assert abs(slow**2 + fast**2 - total**2) < 0.2 * total**2
+    for name in ("chatter.md", "chatter.png"):
+        assert (tmp_path / name).stat().st_size > 0
