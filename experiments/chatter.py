@@ -68,17 +68,18 @@ def vary(values: dict, spec: str) -> dict:
     return {name: new.tolist()}
 
 
-def env_row(tr, i: int, kind: str, dt_s: float) -> dict:
+def env_row(tr, i: int, kind: str, dt_s: float) -> tuple[dict, np.ndarray]:
+    """Environment i's row and its settled true force error (empty without contact)."""
     one = jax.tree.map(lambda a: np.asarray(a[i]), tr)
+    if not one.in_contact.any():
+        return {"kind": kind, "failed": True}, np.zeros(0)
+    settled = metrics.settled_mask(one.t_s, one.in_contact)
     m = metrics.trajectory_metrics(one)
-    contact = one.in_contact.astype(bool)
-    if not contact.any():
-        return {"kind": kind, "failed": True}
-    settled = one.t_s >= one.t_s[np.argmax(contact)] + metrics.SETTLE_S
     f_des = one.rho_frc * one.f_d_ee[:, 2]
-    true = metrics.force_error_bands(one.f_true_ee[:, 2] - f_des, settled, dt_s)
+    e_true = one.f_true_ee[:, 2] - f_des
+    true = metrics.force_error_bands(e_true, settled, dt_s)
     obs = metrics.force_error_bands(one.f_ext_ee[:, 2] - f_des, settled, dt_s)
-    return {
+    row = {
         "kind": kind,
         "failed": bool(one.failed),
         **{f"true_{k}": v for k, v in true.items()},
@@ -89,20 +90,13 @@ def env_row(tr, i: int, kind: str, dt_s: float) -> dict:
         "impact_peak_n": m["impact_peak_n"],
         "alignment_mean_deg": m["alignment_error_deg"]["mean"],
     }
+    return row, e_true[settled]
 
 
-def spectrum(tr, dt_s: float) -> tuple[np.ndarray, np.ndarray]:
-    """Mean power spectrum of the settled true force error over the environments, on the
-    shortest settled segment's frequency grid."""
-    errs = []
-    for i in range(tr.t_s.shape[0]):
-        c = np.asarray(tr.in_contact[i]).astype(bool)
-        if c.any():
-            s = np.asarray(tr.t_s[i]) >= np.asarray(tr.t_s[i])[np.argmax(c)] + metrics.SETTLE_S
-            f_des = np.asarray(tr.rho_frc[i] * tr.f_d_ee[i, :, 2])
-            errs.append((np.asarray(tr.f_true_ee[i, :, 2]) - f_des)[s])
-    n = min(len(e) for e in errs)
-    power = np.mean([np.abs(np.fft.rfft(e[-n:])) ** 2 * dt_s / n for e in errs], axis=0)
+def spectrum(errs: list[np.ndarray], dt_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Mean power spectrum of settled force errors, on the shortest one's frequency grid."""
+    n = min(len(e) for e in errs if len(e))
+    power = np.mean([np.abs(np.fft.rfft(e[-n:])) ** 2 * dt_s / n for e in errs if len(e)], axis=0)
     return np.fft.rfftfreq(n, dt_s), power
 
 
@@ -227,12 +221,14 @@ def main() -> None:
         t0 = time.perf_counter()
         tr = jax.block_until_ready(fn(params, scenes, keys))
         wall = time.perf_counter() - t0
-        rows = [env_row(tr, i, k, config.dt_s) for i, k in enumerate(kinds)]
-        doc["candidates"][name] = {"mean": means(rows), "per_env": rows, "wall_s": wall}
+        rows, errs = zip(
+            *(env_row(tr, i, k, config.dt_s) for i, k in enumerate(kinds)), strict=True
+        )
+        doc["candidates"][name] = {"mean": means(rows), "per_env": list(rows), "wall_s": wall}
         traces[name] = tuple(
             np.asarray(a[flat]) for a in (tr.t_s, tr.f_true_ee[..., 2], tr.rho_frc * tr.f_d_ee[..., 2])
         )  # fmt: skip
-        spectra[name] = spectrum(tr, config.dt_s)
+        spectra[name] = spectrum(errs, config.dt_s)
         m = doc["candidates"][name]["mean"]
         print(f"{name}: true {m['true_total_rms_n']:.3f} N (< 5 Hz {m['true_slow_rms_n']:.3f}, "
               f"> 5 Hz {m['true_fast_rms_n']:.3f}), off {m['off_surface_fraction']:.3f}, "

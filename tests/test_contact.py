@@ -425,7 +425,7 @@ def test_jax_and_numpy_models_agree_deep_in_a_steps_wall():
 CHATTER = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "chatter.py"
 
 
-def test_chatter_cli_rejects_bad_damping_and_gains(tmp_path):
+def test_chatter_cli_rejects_bad_vary_and_gains(tmp_path):
     for bad in (["--vary", "damping_ratio@7=3"], ["--vary", "nope=1"], ["--gains", "nofile"]):
         cmd = [sys.executable, str(CHATTER), "--out", str(tmp_path), *bad]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)

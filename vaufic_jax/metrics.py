@@ -44,6 +44,14 @@ def _mae_rmse(e: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return np.mean(np.abs(e), axis=axis), np.sqrt(np.mean(e**2, axis=axis))
 
 
+def settled_mask(t_s: np.ndarray, in_contact: np.ndarray) -> np.ndarray:
+    """(n,) bool: the samples from SETTLE_S after the first contact on (none without one)."""
+    contact = np.asarray(in_contact).astype(bool)
+    if not contact.any():
+        return np.zeros(contact.shape, bool)
+    return t_s >= t_s[np.argmax(contact)] + SETTLE_S
+
+
 def trajectory_metrics(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
     """Metrics of one environment's trajectory (arrays with leading time axis)."""
     tr = {k: np.asarray(v) for k, v in vars(traj).items()}
@@ -64,7 +72,7 @@ def trajectory_metrics(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
     fmae, frmse = _mae_rmse(f_err)
     fmae_c, frmse_c = _mae_rmse(f_err[contact])
     ftmae, ftrmse = _mae_rmse(f_err_true)
-    settled = tr["t_s"] >= (tr["t_s"][first] + SETTLE_S if contact.any() else np.inf)
+    settled = settled_mask(tr["t_s"], contact)
     impact = (np.arange(len(contact)) >= first) & ~settled
     f_n_true = tr["f_true_ee"][:, force_axis]
 
