@@ -93,6 +93,7 @@ case "$cmd" in
     # minutes): the same command again resumes from out/checkpoint (every finished step or
     # generation is there), and once all steps are done it evaluates and writes summary.json.
     shift 3
+    mkdir -p "$(dirname "$out")"  # its log sits beside it
     resume=()
     [[ -f "$out/checkpoint/state.npz" ]] && resume=(--resume)
     timeout --signal=INT "$limit" env PYTHONPATH="$site" python3 tuning/optimize_gains.py \
