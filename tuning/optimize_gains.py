@@ -15,10 +15,10 @@ DIR/loss.png and DIR/heldout.png.
 Cost on a 2-core CPU (measured 2026-12-15, adam, the defaults: 11 curvatures x 20 s): the
 gradient compiles in ~80 s, a step takes 55-65 s, the held-out evaluation (11 curvatures x
 20 s, Table I and tuned) 44 s; 20 steps take ~23 min, with --transfer-contact mujoco
---transfer-reference mujoco 26 min, peak RSS 1.6 GB. --quick: 137 s. On an H200
-(2026-12-19, reverse mode) setup and compile took 184 s and a step 41-53 s; forward mode,
-which --autodiff auto takes on a GPU, halves the gradient's time there (README, "Tuning
-the gains by gradient").
+--transfer-reference mujoco 26 min, peak RSS 1.6 GB. --quick: 137 s. On one H100
+(2026-12-21, forward mode, which --autodiff auto takes on a GPU) the default run took
+12.3 min in two resumed calls: ~2 min of setup and compile, steps of 23-29 s (README,
+"Tuning the gains by gradient").
 """
 
 import argparse
