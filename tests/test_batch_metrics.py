@@ -260,3 +260,18 @@ def test_force_error_bands_split_a_slow_and_a_fast_sine():
     assert math.isnan(metrics.force_error_bands(e, np.zeros_like(mask), dt)["slow_rms_n"])
     with pytest.raises(ValueError, match="contiguous"):
         metrics.force_error_bands(e, mask & (t < 5.0) | (t > 6.0), dt)
+
+
+def test_sliding_speed_is_the_circles_r_omega_in_a_tilted_ee_frame():
+    """A circle of r = 0.04 m at 2 rad/s in the x-y plane of a tilted ee frame, with a drift
+    along its z that must not count: r omega, to the central difference's (omega dt)^2 / 6."""
+    dt, r, w = 1e-3, 0.04, 2.0
+    t = np.arange(5_000) * dt
+    c, s = np.cos(0.3), np.sin(0.3)
+    R = np.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])  # ee frame, tilted about x
+    p_ee = np.stack([r * np.sin(w * t), r * np.cos(w * t), 0.01 * t], axis=1)
+    p_0 = np.array([0.5, 0.0, 0.3]) + p_ee @ R.T
+    R_0 = np.broadcast_to(R, (t.size, 3, 3))
+    speed = metrics.sliding_speed_m_s(p_0, R_0, t >= 0.5, dt)
+    assert speed == pytest.approx(r * w, rel=1e-5)
+    assert math.isnan(metrics.sliding_speed_m_s(p_0, R_0, np.zeros(t.size, bool), dt))

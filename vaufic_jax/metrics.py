@@ -159,6 +159,21 @@ def force_error_bands(
     }
 
 
+def sliding_speed_m_s(p_0_ee: np.ndarray, R_0_ee: np.ndarray, mask: np.ndarray, dt_s: float):
+    """Mean tangential speed [m/s] of the ee over the samples `mask` (n,): |v_xy^ee|, the
+    ee velocity (central differences of p_0_ee (n, 3), samples dt_s apart) in the ee x-y
+    plane of R_0_ee (n, 3, 3). With the pad on the surface, the speed it slides at (the
+    paper's circle: r omega = 0.08 m/s). NaN for fewer than 3 samples."""
+    idx = np.flatnonzero(mask)
+    idx = idx[(idx > 0) & (idx < len(mask) - 1)]
+    if idx.size == 0:
+        return float("nan")
+    p = np.asarray(p_0_ee, float)
+    v_0 = (p[idx + 1] - p[idx - 1]) / (2.0 * dt_s)
+    v_ee = np.einsum("nji,nj->ni", np.asarray(R_0_ee, float)[idx], v_0)
+    return float(np.mean(np.linalg.norm(v_ee[:, :2], axis=1)))
+
+
 # ----------------------------------------------------------------------------------------------
 # One set of flat metric names, and the same metrics computed on the device
 #
