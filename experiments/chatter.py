@@ -12,8 +12,11 @@ force < 0.5 N). Candidates: Table I, each --gains NAME=PATH (a summary.json or a
 checkpoint's params.json), and each of them again with each --vary NAME[@AXES]=VALUE, one
 at a time (AXES: digits of the (6,) entries, default 2, the pushing axis z; e.g.
 damping_ratio@01=3 sets the tangential damping ratios). Also their motion, impact and alignment
-(`metrics.trajectory_metrics`), the costs such a change may carry. Writes DIR/chatter.json,
-DIR/chatter.md and DIR/chatter.png (force on the first flat curvature, error spectra).
+(`metrics.trajectory_metrics`), the costs such a change may carry, and the speed the pad
+slides at (`metrics.sliding_speed_m_s`). --omega sets the wiping circle's angular rate (the
+paper's 2 rad/s: 0.08 m/s on r = 0.04 m), the sliding speed at the same gains. Writes
+DIR/chatter.json, DIR/chatter.md and DIR/chatter.png (force on the first flat curvature,
+error spectra).
 """
 
 import argparse
@@ -31,6 +34,7 @@ import numpy as np
 
 from vaufic_jax import controller, metrics, tuning
 from vaufic_jax.contact import CONTACT_MODELS
+from vaufic_jax.policy import wiping_policy
 from vaufic_jax.tuning.problem import eval_config, eval_model, make_rollout_batch, scenes_from_seed
 
 OFF_SURFACE_N = 0.5  # true normal force under which the pad is off the surface (rollout's)
@@ -85,6 +89,7 @@ def env_row(tr, i: int, kind: str, dt_s: float) -> tuple[dict, np.ndarray]:
         **{f"true_{k}": v for k, v in true.items()},
         **{f"observer_{k}": v for k, v in obs.items() if k != "peak_hz"},
         "off_surface_fraction": float(np.mean(one.f_true_ee[settled, 2] < OFF_SURFACE_N)),
+        "slide_speed_mm_s": 1e3 * metrics.sliding_speed_m_s(one.p_0_ee, one.R_0_ee, settled, dt_s),
         "motion_mae_x_mm": m["motion_mae_mm"][0],
         "motion_mae_y_mm": m["motion_mae_mm"][1],
         "impact_peak_n": m["impact_peak_n"],
@@ -114,6 +119,7 @@ def write_md(path: pathlib.Path, doc: dict) -> None:
         ("true_peak_hz", "peak [Hz]"),
         ("observer_total_rms_n", "observer, all [N]"),
         ("off_surface_fraction", "off the surface"),
+        ("slide_speed_mm_s", "sliding [mm/s]"),
         ("motion_mae_x_mm", "motion x [mm]"),
         ("motion_mae_y_mm", "motion y [mm]"),
         ("impact_peak_n", "impact [N]"),
@@ -121,7 +127,8 @@ def write_md(path: pathlib.Path, doc: dict) -> None:
     ]
     lines = [
         f"# Force chatter, {doc['contact']} contact ({len(doc['kinds'])} held-out curvatures x "
-        f"{doc['duration_s']:g} s, 1 kHz, settled from {metrics.SETTLE_S} s after first contact)",
+        f"{doc['duration_s']:g} s, 1 kHz, settled from {metrics.SETTLE_S} s after first contact; "
+        f"circle at {doc['omega_rad_s']:g} rad/s)",
         "",
         "Means over the curvatures; the change against Table I in brackets.",
         "",
@@ -191,7 +198,11 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=11, help="held-out curvatures (11: one per kind)")
     ap.add_argument("--duration", type=float, default=20.0, help="s")
     ap.add_argument("--vision", default="jax", choices=("jax", "oracle", "none"))
+    ap.add_argument("--omega", type=float, default=2.0,
+                    help="the wiping circle's angular rate, rad/s (the paper's: 2)")  # fmt: skip
     args = ap.parse_args()
+    if not args.omega > 0:
+        ap.error(f"--omega must be > 0 rad/s, got {args.omega}")
     try:
         cands = candidates(args)
         config = eval_config(args.duration, args.vision, args.contact).replace(record_every=1)
@@ -206,11 +217,13 @@ def main() -> None:
             ap.error(f"none of --kinds {args.kinds} among the held-out kinds {kinds}")
         scenes, keys = jax.tree.map(lambda a: a[np.asarray(keep)], (scenes, keys))
         kinds = tuple(kinds[i] for i in keep)
-    fn = make_rollout_batch(eval_model(), config, env_batch=1)
+    policy = wiping_policy(omega_rad_s=args.omega)
+    fn = make_rollout_batch(eval_model(), config, policy, env_batch=1)
     args.out.mkdir(parents=True, exist_ok=True)
     doc = {
         "command": " ".join(["python", "experiments/chatter.py", *sys.argv[1:]]),
         "contact": args.contact, "n": args.n, "duration_s": args.duration, "vision": args.vision,
+        "omega_rad_s": args.omega,
         "machine": f"{platform.processor() or platform.machine()}, {jax.devices()[0].platform}",
         "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
         "kinds": list(kinds), "candidates": {},

@@ -425,11 +425,45 @@ def test_jax_and_numpy_models_agree_deep_in_a_steps_wall():
 CHATTER = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "chatter.py"
 
 
-def test_chatter_cli_rejects_bad_vary_and_gains(tmp_path):
+def test_chatter_cli_rejects_bad_vary_gains_and_omega(tmp_path):
     for bad in (["--vary", "damping_ratio@7=3"], ["--vary", "nope=1"], ["--gains", "nofile"]):
         cmd = [sys.executable, str(CHATTER), "--out", str(tmp_path), *bad]
         proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
         assert proc.returncode != 0 and "NAME" in proc.stderr, proc.stderr[-2000:]
+    cmd = [sys.executable, str(CHATTER), "--out", str(tmp_path), "--omega", "0"]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert proc.returncode != 0 and "--omega must be > 0" in proc.stderr, proc.stderr[-2000:]
+
+
+def test_chatter_speed_sorts_candidates_of_several_runs_by_sliding_speed(tmp_path):
+    """experiments/chatter_speed.py: the candidates of two runs in one table, slowest first,
+    labelled with their circle's rate; a run without chatter.json is an error."""
+
+    def row(v, e):
+        keys = ("off_surface_fraction", "motion_mae_x_mm", "motion_mae_y_mm")
+        return {"slide_speed_mm_s": v, "true_total_rms_n": e, "true_fast_rms_n": e} | {
+            k: 1.0 for k in keys
+        }
+
+    for run, omega, cands in (("a", 2.0, {"table1": (40.0, 3.0), "slow": (20.0, 1.0)}),
+                              ("b", 1.0, {"table1": (30.0, 2.0)})):  # fmt: skip
+        (tmp_path / run).mkdir()
+        doc = {"omega_rad_s": omega, "candidates": {
+            n: {"mean": row(*v), "per_env": [{**row(*v), "failed": False}]}
+            for n, v in cands.items()}}  # fmt: skip
+        (tmp_path / run / "chatter.json").write_text(json.dumps(doc))
+    script = CHATTER.parent / "chatter_speed.py"
+    out = tmp_path / "out"
+    cmd = [sys.executable, str(script), "--out", str(out), str(tmp_path / "a"), str(tmp_path / "b")]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    labels = [ln.split(" | ")[0][2:] for ln in (out / "speed.md").read_text().splitlines()
+              if ln.startswith("| ") and "rad/s |" in ln]  # fmt: skip
+    assert labels == ["slow, 2 rad/s", "table1, 1 rad/s", "table1, 2 rad/s"]
+    assert (out / "speed.png").stat().st_size > 0
+    cmd = [sys.executable, str(script), "--out", str(out), str(tmp_path)]
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
+    assert proc.returncode != 0 and "no chatter.json" in proc.stderr
 
 
 @pytest.mark.slow
@@ -448,5 +482,6 @@ def test_chatter_cli_splits_each_candidates_force_error(tmp_path):
         total, slow, fast = (row[f"true_{b}_rms_n"] for b in ("total", "slow", "fast"))
         assert 0 < slow <= total and fast > 0
         assert abs(slow**2 + fast**2 - total**2) < 0.2 * total**2
+        assert 0 < row["slide_speed_mm_s"] < 200  # the circle's 80 mm/s, lagging or not
     for name in ("chatter.md", "chatter.png"):
         assert (tmp_path / name).stat().st_size > 0

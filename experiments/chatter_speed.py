@@ -1,0 +1,86 @@
+"""The pad's force chatter against the speed it slides at, over several chatter.py runs.
+
+    python experiments/chatter_speed.py --out experiments/results/chatter_speed \\
+        experiments/results/chatter_speed/omega{2,1.5,1,0.5}
+
+Reads each DIR/chatter.json (`experiments/chatter.py`) and puts every candidate, whatever
+set its speed (a gain, or the circle's rate --omega), on one pair of axes: the settled true
+force error's RMS against the mean tangential speed of the ee (`metrics.sliding_speed_m_s`),
+means over the run's curvatures and each curvature on its own. Writes DIR/speed.md (the
+candidates sorted by speed) and DIR/speed.png.
+"""
+
+import argparse
+import json
+import pathlib
+
+
+def load(runs: list[pathlib.Path]) -> list[dict]:
+    """One row per candidate of each run: its label, means and per-curvature rows."""
+    rows = []
+    for run in runs:
+        doc = json.loads((run / "chatter.json").read_text())
+        for name, c in doc["candidates"].items():
+            if "slide_speed_mm_s" not in c["mean"]:
+                raise SystemExit(f"{run}: no sliding speed (a chatter.py run older than --omega)")
+            label = f"{name}, {doc.get('omega_rad_s', 2.0):g} rad/s"
+            rows.append({"label": label, "mean": c["mean"], "per_env": c["per_env"]})
+    return sorted(rows, key=lambda r: r["mean"]["slide_speed_mm_s"])
+
+
+def write_md(path: pathlib.Path, rows: list[dict]) -> None:
+    lines = [
+        "# Force chatter against sliding speed (means over each run's curvatures)",
+        "",
+        "| candidate, circle rate | sliding [mm/s] | true force, all [N] | > 5 Hz [N] "
+        "| off the surface | motion x / y [mm] |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        m = r["mean"]
+        lines.append(
+            f"| {r['label']} | {m['slide_speed_mm_s']:.1f} | {m['true_total_rms_n']:.2f} "
+            f"| {m['true_fast_rms_n']:.2f} | {m['off_surface_fraction']:.4f} "
+            f"| {m['motion_mae_x_mm']:.1f} / {m['motion_mae_y_mm']:.1f} |"
+        )
+    path.write_text("\n".join(lines) + "\n")
+
+
+def plot(path: pathlib.Path, rows: list[dict]) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(7, 4.5))
+    for r in rows:
+        env = [e for e in r["per_env"] if not e["failed"]]
+        (pt,) = ax.plot(r["mean"]["slide_speed_mm_s"], r["mean"]["true_total_rms_n"], "o",
+                        label=r["label"])  # fmt: skip
+        ax.plot([e["slide_speed_mm_s"] for e in env], [e["true_total_rms_n"] for e in env],
+                ".", color=pt.get_color(), alpha=0.4)  # fmt: skip
+    ax.set(xlabel="mean sliding speed of the ee [mm/s]", ylabel="settled true force RMSE [N]",
+           title="chatter against sliding speed (large: means; small: curvatures)")  # fmt: skip
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=130)
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
+    ap.add_argument("--out", type=pathlib.Path, required=True)
+    ap.add_argument("runs", nargs="+", type=pathlib.Path, help="chatter.py output folders")
+    args = ap.parse_args()
+    missing = [str(r) for r in args.runs if not (r / "chatter.json").is_file()]
+    if missing:
+        ap.error(f"no chatter.json in {', '.join(missing)}")
+    rows = load(args.runs)
+    args.out.mkdir(parents=True, exist_ok=True)
+    write_md(args.out / "speed.md", rows)
+    plot(args.out / "speed.png", rows)
+    print((args.out / "speed.md").read_text())
+
+
+if __name__ == "__main__":
+    main()
