@@ -283,18 +283,21 @@ def _energy_accounts(dt, infos):
     )
 
 
+@pytest.mark.parametrize("vel_err", [False, True], ids=["paper", "velocity_error_damping"])
 @given(**trajectory_args)
 @example(**DRAIN)
 @example(**FILL)
-def test_tanks_energy_balance_and_passivity(controller_fns, **kw):
+def test_tanks_energy_balance_and_passivity(controller_fns, vel_err, **kw):
     """The discrete energy balance of the two tanks, step by step and in total, and the
     passivity bound it implies for the guarded ports (variable spring + force loop):
         S_t[k+1] = min(S_t[k] + (credit - paid)[k], S_t,max)              (each tank, each k)
         S_t(K) - S_t(0) = sum(credit - paid) - (energy clipped at the upper limit)
-        sum injected <= (S_ti(0) - S_ti,min) + (S_tf(0) - S_tf,min) + sum credited."""
+        sum injected <= (S_ti(0) - S_ti,min) + (S_tf(0) - S_tf,min) + sum credited.
+    With damp_velocity_error the port also carries D xdot_d: the same identities."""
+    opts = ctl.ControllerOptions(damp_velocity_error=vel_err)
     with jax.enable_x64(True):  # the identity, in float64 (see BALANCE_TOL_J)
         params, state0, dt, (_, states, infos) = _run_trajectory(
-            controller_fns, ctl.ControllerOptions(), np.float64, **kw
+            controller_fns, opts, np.float64, **kw
         )
         assert states.S_ti_j.dtype == np.float64
     acc = _energy_accounts(float(dt), infos)

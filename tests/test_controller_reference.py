@@ -518,6 +518,7 @@ OPTION_SETS = {
     "no_tanks": dict(use_tanks=False),
     "tactile_only_fixed_K": dict(use_vision=False, adaptive_stiffness=False),
     "tactile_monitor_no_force_shaping": dict(monitor_vision_terms=False, force_shaping=False),
+    "velocity_error_damping": dict(damp_velocity_error=True),
 }
 
 
@@ -528,6 +529,7 @@ def test_step_vs_reference_random(name, controller_fns):
     ref_kw = dict(
         use_tanks=opts.use_tanks, adaptive=opts.adaptive_stiffness, use_vision=opts.use_vision,
         monitor_vision=opts.monitor_vision_terms, force_shaping=opts.force_shaping,
+        damp_velocity_error=opts.damp_velocity_error,
     )  # fmt: skip
     step = controller_fns.step(opts)
     triggered = 0

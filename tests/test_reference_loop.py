@@ -86,14 +86,17 @@ ROT_ATOL = 1e-12
 STEADY_FROM_S = 0.3
 
 
-def _run_both(duration_s: float, record_every: int, contact: str = "mujoco"):
+def _run_both(
+    duration_s: float, record_every: int, contact: str = "mujoco", options=ControllerOptions()
+):
     surf = surfaces.paper_surface()
     cm = experiment.model_for(surf)
     scene = experiment.make_scene(cm, surf)
     params = controller.make_params()
     cfg = rollout.LoopConfig(
-        duration_s=duration_s, vision="oracle", record_every=record_every, contact=contact
-    )
+        duration_s=duration_s, vision="oracle", record_every=record_every, contact=contact,
+        options=options,
+    )  # fmt: skip
     m = rollout.put_model(cm)
     fn = jax.jit(lambda p, s, k: rollout.rollout(p, s, paper_policy(), k, model=m, config=cfg))
     # The reference loop keeps no passivity ledger (the books are checked per step against
@@ -217,6 +220,19 @@ def test_smooth_contact_loops_agree_while_wiping():
     _assert_smooth_loops_agree(mj, ref)
     assert mj["rho_align"].max() == 1.0
     assert max(_metrics(mj)["motion_mae_mm"][:2]) > 5.0  # the tool did move along the path
+
+
+@pytest.mark.slow
+def test_smooth_contact_loops_agree_with_velocity_error_damping():
+    """The same 10 s with ControllerOptions.damp_velocity_error (outside the paper): the MJX
+    loop and the C reference loop (its numpy law) agree, and the feed-forward damping makes
+    the tool follow the circle closer than the paper's -D xdot does."""
+    opts = ControllerOptions(damp_velocity_error=True)
+    mj, ref = _run_both(10.0, 10, contact="smooth", options=opts)
+    _assert_smooth_loops_agree(mj, ref)
+    paper, _ = _run_both(10.0, 10, contact="smooth")
+    motion = lambda d: np.asarray(_metrics(d)["motion_mae_mm"][:2])  # noqa: E731
+    assert np.all(motion(mj) < 0.9 * motion(paper)), (motion(mj), motion(paper))
 
 
 @pytest.mark.slow

@@ -165,6 +165,11 @@ class ControllerOptions:
       monitor; re-alignment still uses the seen normal when use_vision).
     force_shaping: rho_frc shapes the force loop (paper eq. rho_frc; off: rho_frc = 1, the
       force loop pushes at full strength however far the surface is).
+    damp_velocity_error: outside the paper, off by default. The translational damping acts on
+      the velocity error, D (xdot_d - xdot), instead of the paper's -D xdot (eq. UFIC), which
+      brakes the wiping itself (docs/contact.md, "The chatter follows the sliding speed").
+      The feed-forward part D xdot_d rides the impedance tank's variable port, so the tank
+      pays its power and the passivity bound is the paper's.
     smoothing: exact or smooth switches (see switches.Smoothing).
     """
 
@@ -173,4 +178,5 @@ class ControllerOptions:
     use_vision: bool = static_field(default=True)
     monitor_vision_terms: bool = static_field(default=True)
     force_shaping: bool = static_field(default=True)
+    damp_velocity_error: bool = static_field(default=False)
     smoothing: Smoothing = static_field(default=Smoothing())

@@ -11,8 +11,12 @@ Which stiffness varies (docs/paper_readings.md, reading 2): eq. (stiffness) shap
 translational stiffness K_C,t = rho_align R K_max,t R^T; the rotational stiffness K_max,r
 stays constant (K_const = diag(0, 0, 0, K_max,r)), so the robot can re-orient while
 rho_align = 0.
+Outside the paper, `ControllerOptions.damp_velocity_error` adds the feed-forward damping
+D_t xdot_d,t to the guarded variable port (module `params`, ControllerOptions):
+    f^ee = ... - D xdot + sigma_i (-rho_align K_max,t x~ + D_t xdot_d,t) + ...
 """
 
+import jax
 import jax.numpy as jnp
 
 from vaufic_jax import so3
@@ -171,6 +175,12 @@ def step(
     D_ee = ufic.damping_ee(params.K_max_ee, params.damping_ratio, Lambda_ee)
     f_const = -(1.0 - _TRANS) * params.K_max_ee * x_err - D_ee * v_ee
     f_var_req = -rho * _TRANS * params.K_max_ee * x_err
+    if options.damp_velocity_error:
+        # xdot_d of the policy in its (re-expressed) frame; the anchor's own motion during a
+        # re-alignment is left out. The tank pays xdot^T D xdot_d through sigma_i.
+        xdot_d_ee = jax.jvp(policy.motion_ee, (t,), (jnp.ones_like(t),))[1]
+        v_d_ee = jnp.concatenate([R.T @ (rs.R_target_0 @ xdot_d_ee[:3]), jnp.zeros(3, R.dtype)])
+        f_var_req = f_var_req + _TRANS * D_ee * v_d_ee
     P_damp = jnp.dot(v_ee, D_ee * v_ee)
 
     # Force loop (PI in the ee frame), shaped by rho_frc.

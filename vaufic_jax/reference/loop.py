@@ -173,6 +173,7 @@ def reference_rollout(
         use_vision=options.use_vision,
         monitor_vision=options.monitor_vision_terms,
         force_shaping=options.force_shaping,
+        damp_velocity_error=options.damp_velocity_error,
     )
     K_O = np.broadcast_to(np.asarray(observer_gain_per_s, float), (nj,))
     bias = np.broadcast_to(np.asarray(torque_bias_nm, float), (nj,))

@@ -306,6 +306,12 @@ def motion_ee(pol: dict[str, Any], t: float) -> Array:
     return np.array([r * np.sin(w * t), r * (np.cos(w * t) - 1.0) + v * t, 0, 0, 0, 0])
 
 
+def velocity_ee(pol: dict[str, Any], t: float) -> Array:
+    """d/dt x_d^ee(t) (6,) of the wiping policy, by hand: [r w cos wt, -r w sin wt + v, 0...]."""
+    r, w, v = pol["radius_m"], pol["omega_rad_s"], pol["drift_m_s"]
+    return np.array([r * w * np.cos(w * t), -r * w * np.sin(w * t) + v, 0, 0, 0, 0])
+
+
 def realign_update(rs, *, t, rho, thr, T, p, R, n_s, ok, x_d_t):
     """Re-alignment: (state, R_cmd, reset weight, started, zeta). Trigger rho_align <= thr;
     a rotation starts when triggered, none is running and a normal is seen, from the
@@ -369,6 +375,7 @@ def step(
     use_vision: bool = True,
     monitor_vision: bool = True,
     force_shaping: bool = True,
+    damp_velocity_error: bool = False,
 ) -> tuple[Array, dict[str, Any], dict[str, Any]]:
     """One VA-UFIC step in the base frame: (tau (nv,) [N m], next state, info dict).
 
@@ -377,7 +384,8 @@ def step(
     into the surface, l_s, vision_ok. Options (the library's ControllerOptions): use_tanks,
     adaptive (adaptive_stiffness; off: rho_align held at 1), use_vision (off: theta = l_s = 0,
     no rotation), monitor_vision (monitor_vision_terms; off: C without xi theta + gamma l_s),
-    force_shaping (off: rho_frc = 1).
+    force_shaping (off: rho_frc = 1), damp_velocity_error (outside the paper: the
+    translational damping on xdot_d - xdot, its feed-forward D xdot_d in the tank's port).
     """
     R, t, p, v = s["R_0_ee"], s["t_s"], s["p_0_ee"], s["v_0_ee"]
     T = blk(R)
@@ -416,6 +424,9 @@ def step(
     K_var, K_const = stiffness_0(rho, P["K_max_ee"], R)
     f_const = -K_const @ e_0 - D_0 @ v
     f_var_req = -K_var @ e_0
+    if damp_velocity_error:
+        v_d = np.concatenate([rs["R_target_0"] @ velocity_ee(pol, t)[:3], np.zeros(3)])
+        f_var_req = f_var_req + np.diag([1.0, 1.0, 1.0, 0.0, 0.0, 0.0]) @ D_0 @ v_d
     P_damp = v @ D_0 @ v
     f_f_ee, f_err = force_pi(
         f_d_ee, s["f_ext_ee"], st["force_integral_ee"], P["K_p"], P["K_i"], P["force_axes_ee"]
