@@ -11,7 +11,8 @@ the error's dominant frequency and the time the pad spends off the surface (true
 force < 0.5 N). Candidates: Table I, each --gains NAME=PATH (a summary.json or a
 checkpoint's params.json), and each of them again with each --vary NAME[@AXES]=VALUE, one
 at a time (AXES: digits of the (6,) entries, default 2, the pushing axis z; e.g.
-damping_ratio@01=3 sets the tangential damping ratios). Also their motion, impact and alignment
+damping_ratio@01=3 sets the tangential damping ratios). --damp-velocity-error runs the law
+with `ControllerOptions.damp_velocity_error` (outside the paper: D (xdot_d - xdot)). Also their motion, impact and alignment
 (`metrics.trajectory_metrics`), the costs such a change may carry, and the speed the pad
 slides at (`metrics.sliding_speed_m_s`). --omega sets the wiping circle's angular rate (the
 paper's 2 rad/s: 0.08 m/s on r = 0.04 m), the sliding speed at the same gains. Writes
@@ -128,7 +129,8 @@ def write_md(path: pathlib.Path, doc: dict) -> None:
     lines = [
         f"# Force chatter, {doc['contact']} contact ({len(doc['kinds'])} held-out curvatures x "
         f"{doc['duration_s']:g} s, 1 kHz, settled from {metrics.SETTLE_S} s after first contact; "
-        f"circle at {doc['omega_rad_s']:g} rad/s)",
+        f"circle at {doc['omega_rad_s']:g} rad/s"
+        + ("; damping on xdot_d - xdot, outside the paper)" if doc["damp_velocity_error"] else ")"),
         "",
         "Means over the curvatures; the change against Table I in brackets.",
         "",
@@ -200,12 +202,16 @@ def main() -> None:
     ap.add_argument("--vision", default="jax", choices=("jax", "oracle", "none"))
     ap.add_argument("--omega", type=float, default=2.0,
                     help="the wiping circle's angular rate, rad/s (the paper's: 2)")  # fmt: skip
+    ap.add_argument("--damp-velocity-error", action="store_true",
+                    help="outside the paper: damp xdot_d - xdot (ControllerOptions)")  # fmt: skip
     args = ap.parse_args()
     if not args.omega > 0:
         ap.error(f"--omega must be > 0 rad/s, got {args.omega}")
     try:
         cands = candidates(args)
         config = eval_config(args.duration, args.vision, args.contact).replace(record_every=1)
+        if args.damp_velocity_error:
+            config = config.replace(options=config.options.replace(damp_velocity_error=True))
         config.validate()
     except (tuning.TuningError, controller.InvalidParameterError, OSError) as e:
         ap.error(str(e))
@@ -223,7 +229,7 @@ def main() -> None:
     doc = {
         "command": " ".join(["python", "experiments/chatter.py", *sys.argv[1:]]),
         "contact": args.contact, "n": args.n, "duration_s": args.duration, "vision": args.vision,
-        "omega_rad_s": args.omega,
+        "omega_rad_s": args.omega, "damp_velocity_error": args.damp_velocity_error,
         "machine": f"{platform.processor() or platform.machine()}, {jax.devices()[0].platform}",
         "date_utc": time.strftime("%Y-%m-%d %H:%M", time.gmtime()),
         "kinds": list(kinds), "candidates": {},

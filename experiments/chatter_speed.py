@@ -1,18 +1,20 @@
 """The pad's force chatter against the speed it slides at, over several chatter.py runs.
 
     python experiments/chatter_speed.py --out experiments/results/chatter_speed \\
-        experiments/results/chatter_speed/omega{2,1.5,1,0.5}
+        experiments/results/chatter_speed/{omega2,omega1.5,omega1,omega0.5,velocity_error}
 
-Reads each DIR/chatter.json (`experiments/chatter.py`) and puts every candidate, whatever
-set its speed (a gain, or the circle's rate --omega), on one pair of axes: the settled true
-force error's RMS against the mean tangential speed of the ee (`metrics.sliding_speed_m_s`),
-means over the run's curvatures and each curvature on its own. Writes DIR/speed.md (the
-candidates sorted by speed) and DIR/speed.png.
+Reads each DIR/chatter.json (`experiments/chatter.py`) and puts every candidate on one
+pair of axes, whatever set its speed (a gain, the circle's rate --omega, or
+--damp-velocity-error): the settled true force error's RMS against the mean tangential speed
+of the ee (`metrics.sliding_speed_m_s`), means over the run's curvatures and each curvature
+on its own. Writes DIR/speed.md (the candidates sorted by speed) and DIR/speed.png.
 """
 
 import argparse
 import json
 import pathlib
+
+import numpy as np
 
 
 def load(runs: list[pathlib.Path]) -> list[dict]:
@@ -24,6 +26,7 @@ def load(runs: list[pathlib.Path]) -> list[dict]:
             if "slide_speed_mm_s" not in c["mean"]:
                 raise SystemExit(f"{run}: no sliding speed (a chatter.py run older than --omega)")
             label = f"{name}, {doc.get('omega_rad_s', 2.0):g} rad/s"
+            label += ", damping on xdot_d - xdot" if doc.get("damp_velocity_error") else ""
             rows.append({"label": label, "mean": c["mean"], "per_env": c["per_env"]})
     return sorted(rows, key=lambda r: r["mean"]["slide_speed_mm_s"])
 
@@ -53,14 +56,17 @@ def plot(path: pathlib.Path, rows: list[dict]) -> None:
     import matplotlib.pyplot as plt
 
     fig, ax = plt.subplots(figsize=(7, 4.5))
-    for r in rows:
+    colors = plt.cm.tab20(np.linspace(0, 1, max(len(rows), 2)))
+    for r, color in zip(rows, colors, strict=False):
         env = [e for e in r["per_env"] if not e["failed"]]
-        (pt,) = ax.plot(r["mean"]["slide_speed_mm_s"], r["mean"]["true_total_rms_n"], "o",
-                        label=r["label"])  # fmt: skip
+        marker = "s" if "xdot_d" in r["label"] else "o"
+        ax.plot(r["mean"]["slide_speed_mm_s"], r["mean"]["true_total_rms_n"], marker,
+                color=color, label=r["label"])  # fmt: skip
         ax.plot([e["slide_speed_mm_s"] for e in env], [e["true_total_rms_n"] for e in env],
-                ".", color=pt.get_color(), alpha=0.4)  # fmt: skip
+                ".", color=color, alpha=0.4)  # fmt: skip
     ax.set(xlabel="mean sliding speed of the ee [mm/s]", ylabel="settled true force RMSE [N]",
-           title="chatter against sliding speed (large: means; small: curvatures)")  # fmt: skip
+           title="chatter against sliding speed\n(large: means; small: curvatures; "
+                 "squares: damping on xdot_d - xdot)")  # fmt: skip
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
