@@ -209,9 +209,9 @@ def main() -> None:
         ap.error(f"--omega must be > 0 rad/s, got {args.omega}")
     try:
         cands = candidates(args)
-        config = eval_config(args.duration, args.vision, args.contact).replace(record_every=1)
-        if args.damp_velocity_error:
-            config = config.replace(options=config.options.replace(damp_velocity_error=True))
+        config = eval_config(
+            args.duration, args.vision, args.contact, args.damp_velocity_error
+        ).replace(record_every=1)
         config.validate()
     except (tuning.TuningError, controller.InvalidParameterError, OSError) as e:
         ap.error(str(e))

@@ -664,6 +664,21 @@ def test_contact_ensemble_config_is_cmaes_only_and_round_trips():
             tuning.TunerConfig(**bad).validate()
 
 
+def test_damp_velocity_error_reaches_every_loop_of_a_run():
+    """TunerConfig.damp_velocity_error: in the training loops (smooth and exact), the held-out
+    evaluation's, and the round trip; a config saved before the field keeps the paper's law."""
+    cfg = tuning.TunerConfig(damp_velocity_error=True)
+    assert tuning.TunerConfig.from_json(json.loads(json.dumps(cfg.to_json()))) == cfg
+    old = tuning.TunerConfig().to_json()
+    del old["damp_velocity_error"]
+    assert not tuning.TunerConfig.from_json(old).damp_velocity_error
+    for flag in (False, True):
+        train = tuning.train_config(1.0, 0.05, "oracle", True, damp_velocity_error=flag)
+        assert train.options.damp_velocity_error is flag and train.options.smoothing.enabled
+        ev = tuning.eval_config(1.0, "oracle", damp_velocity_error=flag)
+        assert ev.options.damp_velocity_error is flag and not ev.options.smoothing.enabled
+
+
 def test_cmaes_penalises_candidates_outside_the_box():
     theta = tuning.from_params(controller.make_params(), ("C_m",))
     lo, hi = tuning.log_bounds(("C_m",))

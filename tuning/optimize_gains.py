@@ -109,6 +109,9 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap.add_argument("--train-exact", action="store_true",
                     help="cmaes: train with the exact law and the scene's solver iterations "
                     "(the evaluation's loop) instead of the smooth law and 1 iteration")  # fmt: skip
+    ap.add_argument("--damp-velocity-error", action="store_true",
+                    help="outside the paper: every loop damps xdot_d - xdot (ControllerOptions; "
+                    "Table I too)")  # fmt: skip
     ap.add_argument("--eval-contact", default=d.eval_contact, choices=sorted(CONTACT_MODELS),
                     help="held-out evaluation's contact model (default: the loop's)")  # fmt: skip
     ap.add_argument("--no-checkpoint", action="store_true", help="no jax.checkpoint per step")
@@ -163,6 +166,7 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
         sigma0=a.sigma0, temperature=a.temperature, vision=a.vision,
         contact=a.contact[0] if len(a.contact) == 1 else tuple(a.contact),
         train_exact=a.train_exact, eval_contact=a.eval_contact,
+        damp_velocity_error=a.damp_velocity_error,
         checkpoint=not a.no_checkpoint, env_batch=a.env_batch, truncate_s=a.truncate or None, loss=loss,
         n_heldout=a.n_heldout, heldout_seed=a.heldout_seed, eval_duration_s=a.eval_duration,
         start=tuning.load_values(a.start) if a.start else None,

@@ -83,12 +83,13 @@ def training_loss(cfg: TunerConfig, base: controller.ControllerParams | None = N
 
 def _contact_loss(cfg: TunerConfig, contact: str, base: controller.ControllerParams):
     if cfg.train_exact:  # the evaluation's loop (CMA-ES needs no gradient)
-        model, config = eval_model(), eval_config(cfg.duration_s, cfg.vision, contact)
+        config = eval_config(cfg.duration_s, cfg.vision, contact, cfg.damp_velocity_error)
+        model = eval_model()
     else:
         model = train_model()
         config = train_config(
             cfg.duration_s, cfg.temperature, cfg.vision, cfg.checkpoint, cfg.backprop_window_s,
-            contact,
+            contact, cfg.damp_velocity_error,
         )  # fmt: skip
     return make_loss_fn(model, config, cfg.loss, base)
 

@@ -68,6 +68,10 @@ class TunerConfig:
     train_exact: CMA-ES only: train with the evaluation's loop (the exact law, the scene's
       solver iterations) instead of the smooth law and one solver iteration, which only a
       gradient needs. Under MuJoCo's contact the two differ (docs/tuning.md, session 10).
+    damp_velocity_error: every loop of the run (training, held out, transfers) takes
+      `ControllerOptions.damp_velocity_error`, outside the paper (docs/contact.md); the
+      held-out Table I runs with it too, so the run's changes are against Table I under the
+      same law.
     start: where the search starts, {name: value} for some of `names` (the rest at Table I;
       None: Table I), e.g. another run's tuned gains (`--start FILE`): adam's first point,
       CMA-ES's initial mean. The relative loss stays relative to Table I.
@@ -92,6 +96,7 @@ class TunerConfig:
     vision: str = "jax"
     contact: str | tuple[str, ...] = "smooth"  # training contact model(s) (vaufic_jax.contact)
     train_exact: bool = False
+    damp_velocity_error: bool = False
     eval_contact: str | None = None  # held-out evaluation's (None: the loop's default)
     checkpoint: bool = True
     env_batch: int = 11

@@ -150,7 +150,10 @@ def heldout(
     if loop not in ("mjx", "reference"):
         raise TuningError(f"loop must be mjx or reference, got {loop!r}")
     scenes, keys, kinds = scenes_from_seed(cfg.heldout_seed, cfg.n_heldout, stratify=cfg.stratify)
-    config = eval_config(cfg.eval_duration_s, vision or cfg.vision, contact or cfg.eval_contact)
+    config = eval_config(
+        cfg.eval_duration_s, vision or cfg.vision, contact or cfg.eval_contact,
+        cfg.damp_velocity_error,
+    )  # fmt: skip
     compile_s = 0.0
     if loop == "reference":  # C MuJoCo, one environment at a time: nothing to compile
 

@@ -123,11 +123,15 @@ def train_config(
     checkpoint: bool = True,
     truncate_s: float | None = None,
     contact: str | None = None,
+    damp_velocity_error: bool = False,
 ) -> rollout.LoopConfig:
     """Loop configuration of a training rollout: smooth law, checkpointed steps, backprop
     truncated every `truncate_s` (None: the full horizon), `contact` model (None: the
-    loop's default)."""
-    opts = ControllerOptions(smoothing=Smoothing(enabled=True, temperature=temperature))
+    loop's default), `ControllerOptions.damp_velocity_error`."""
+    opts = ControllerOptions(
+        smoothing=Smoothing(enabled=True, temperature=temperature),
+        damp_velocity_error=damp_velocity_error,
+    )
     config = rollout.LoopConfig(
         duration_s=duration_s, vision=vision, checkpoint=checkpoint, options=opts
     )
@@ -150,10 +154,15 @@ def eval_model() -> Any:
 
 
 def eval_config(
-    duration_s: float = 20.0, vision: str = "jax", contact: str | None = None
+    duration_s: float = 20.0,
+    vision: str = "jax",
+    contact: str | None = None,
+    damp_velocity_error: bool = False,
 ) -> rollout.LoopConfig:
-    """The exact law (default options) for evaluation; `contact` None: the loop's default."""
-    config = rollout.LoopConfig(duration_s=duration_s, vision=vision)
+    """The exact law (default options but `damp_velocity_error`) for evaluation; `contact`
+    None: the loop's default."""
+    opts = ControllerOptions(damp_velocity_error=damp_velocity_error)
+    config = rollout.LoopConfig(duration_s=duration_s, vision=vision, options=opts)
     return (config if contact is None else config.replace(contact=contact)).validate()
 
 
