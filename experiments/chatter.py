@@ -11,13 +11,13 @@ the error's dominant frequency and the time the pad spends off the surface (true
 force < 0.5 N). Candidates: Table I, each --gains NAME=PATH (a summary.json or a
 checkpoint's params.json), and each of them again with each --vary NAME[@AXES]=VALUE, one
 at a time (AXES: digits of the (6,) entries, default 2, the pushing axis z; e.g.
-damping_ratio@01=3 sets the tangential damping ratios). --damp-velocity-error runs the law
-with `ControllerOptions.damp_velocity_error` (outside the paper: D (xdot_d - xdot)). Also their motion, impact and alignment
-(`metrics.trajectory_metrics`), the costs such a change may carry, and the speed the pad
-slides at (`metrics.sliding_speed_m_s`). --omega sets the wiping circle's angular rate (the
-paper's 2 rad/s: 0.08 m/s on r = 0.04 m), the sliding speed at the same gains. Writes
-DIR/chatter.json, DIR/chatter.md and DIR/chatter.png (force on the first flat curvature,
-error spectra).
+damping_ratio@01=3 sets the tangential damping ratios). Also their motion, impact and
+alignment (`metrics.trajectory_metrics`), the costs such a change may carry, and the speed
+the pad slides at (`metrics.sliding_speed_m_s`). --omega sets the wiping circle's angular
+rate (the paper's 2 rad/s: 0.08 m/s on r = 0.04 m), the sliding speed at the same gains;
+--damp-velocity-error runs the law with `ControllerOptions.damp_velocity_error` (outside
+the paper: D (xdot_d - xdot)). Writes DIR/chatter.json, DIR/chatter.md and DIR/chatter.png
+(force on the first flat curvature, error spectra).
 """
 
 import argparse
