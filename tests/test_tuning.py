@@ -924,6 +924,44 @@ def test_front_tabulates_each_runs_changes_and_weights(tmp_path: pathlib.Path):
     assert "| settled force RMSE, observer | -30 % | -40 % (2/2) | +10 % (0/2) |" in table
 
 
+def test_front_rebases_runs_on_another_runs_table1():
+    """--baseline: a run measured against another run's Table I (e.g. the paper's law for a
+    run with an option outside it); its own Table I is ignored, a transfer the baseline
+    lacks is dropped, and other held-out curvatures are refused."""
+    import importlib.util
+
+    path = pathlib.Path(__file__).resolve().parents[1] / "tuning" / "front.py"
+    spec = importlib.util.spec_from_file_location("front", path)
+    mod = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(mod)
+    keys = (*tuning.GOALS, *tuning.NO_LOWER)
+
+    def cand(values):  # an `evaluate` output over two curvatures
+        return {"per_env": [{k: v for k in keys} for v in values],
+                "summary": {k: {"mean": sum(values) / len(values)} for k in keys}}  # fmt: skip
+
+    def ev(table1, tuned, kinds=("flat", "bump")):
+        return {"loop": "mjx", "contact": "smooth", "vision": "jax", "kinds": list(kinds),
+                "table1": cand(table1), "tuned": cand(tuned),
+                "goals": tuning.goals(cand(table1), cand(tuned)),
+                "tuned_minus_table1": tuning.paired(cand(table1), cand(tuned))}  # fmt: skip
+
+    loss = dataclasses.asdict(tuning.LossConfig.relative_preset())
+    run = {"config": {"loss": loss, "method": "cmaes", "damp_velocity_error": True},
+           "train": {"loss": [5.0, 3.0]}, "heldout": ev((1.0, 1.0), (1.0, 2.0)),
+           "transfer": {"mujoco": ev((1.0, 1.0), (3.0, 3.0))}}  # fmt: skip
+    base = {"heldout": ev((2.0, 4.0), (2.0, 4.0)), "transfer": {}}
+    rebased = mod.rebase(run, base)
+    assert rebased["transfer"] == {} and run["transfer"]  # the input is left as it was
+    g = rebased["heldout"]["goals"]["motion_mae_x_mm"]
+    assert g["table1"] == 3.0 and g["relative_change"] == pytest.approx(-0.5)
+    assert rebased["heldout"]["tuned_minus_table1"]["motion_mae_x_mm"]["n_lower"] == 2
+    out = mod.front({"vd": rebased})
+    assert out["runs"]["vd"]["law"] == "velocity-error damping"
+    with pytest.raises(ValueError, match="held-out curvatures"):
+        mod.rebase(run, {"heldout": ev((2.0, 4.0), (2.0, 4.0), kinds=("step", "dip"))})
+
+
 def test_env_batch_gives_the_same_gradient_as_one_at_a_time():
     """lax.map one environment at a time vs vmapped in pairs: the same per-env values and
     gradients (a quadratic stand-in for the loop, so only the batching differs)."""

@@ -9,15 +9,26 @@ evaluation (the held-out one and each transfer the runs share), a markdown table
 metric, each run's relative change and on how many held-out curvatures it improved; the
 weights that differ from the relative preset head the columns. Writes DIR/front.json (the
 same numbers) and DIR/front.png.
+
+--baseline DIR measures every run against that run's Table I instead of its own, e.g. runs
+tuned with `ControllerOptions.damp_velocity_error` (whose Table I has the option too)
+against Table I under the paper's law; the baseline must hold the same held-out curvatures
+and the transfers compared.
+
+    python tuning/front.py --out tuning/results/velocity_error_front \
+        --baseline tuning/results/table1_paper_law adam=tuning/results/velocity_error_damping_z \
+        cmaes=tuning/results/velocity_error_cmaes
 """
 
 import argparse
+import copy
+import dataclasses
 import json
 import pathlib
 
 from vaufic_jax import plots
 from vaufic_jax.tuning import LossConfig
-from vaufic_jax.tuning.heldout import GOALS, NO_LOWER
+from vaufic_jax.tuning.heldout import GOALS, NO_LOWER, goals, paired
 
 LABELS = {
     "force_rmse_settled_n": "settled force RMSE, observer",
@@ -34,11 +45,38 @@ HELDOUT = "heldout"  # the run's own evaluation (the training contact); "transfe
 
 
 def weights_changed(summary: dict) -> str:
-    """The run's loss weights that differ from the relative preset ("preset weights" if none,
-    "absolute objective" for a run on the absolute form)."""
+    """The run's loss settings that differ from the relative preset ("preset weights" if
+    none, "absolute objective" for a run on the absolute form)."""
     preset, used = LossConfig.relative_preset(), summary["config"]["loss"]
-    diff = [f"{t}={used[t]:g}" for t in LossConfig.TERMS if used[t] != getattr(preset, t)]
+    fields = [f.name for f in dataclasses.fields(LossConfig) if f.name != "relative"]
+    diff = [
+        f"{t}={used[t]:g}" if isinstance(used[t], float | int) else f"{t}={used[t]}"
+        for t in fields
+        if t in used and used[t] != getattr(preset, t)
+    ]
     return (", ".join(diff) or "preset weights") if used["relative"] else "absolute objective"
+
+
+def rebase(summary: dict, baseline: dict) -> dict:
+    """The run's evaluations measured against the baseline run's Table I (the same held-out
+    curvatures, checked); a transfer the baseline lacks is dropped."""
+    out = copy.deepcopy(summary)
+    base_transfer = baseline.get("transfer") or {}
+    out["transfer"] = {e: v for e, v in (out.get("transfer") or {}).items() if e in base_transfer}
+    pairs = [(out[HELDOUT], baseline[HELDOUT])]
+    pairs += [(v, base_transfer[e]) for e, v in out["transfer"].items()]
+    for ev, base in pairs:
+        if ev["kinds"] != base["kinds"] or len(ev["tuned"]["per_env"]) != len(
+            base["table1"]["per_env"]
+        ):
+            raise ValueError(
+                f"the baseline's held-out curvatures {base['kinds']} are not the run's "
+                f"{ev['kinds']}: run both with the same --n-heldout and --heldout-seed"
+            )
+        ev["table1"] = base["table1"]
+        ev["goals"] = goals(base["table1"], ev["tuned"])
+        ev["tuned_minus_table1"] = paired(base["table1"], ev["tuned"])
+    return out
 
 
 def evaluation_changes(ev: dict) -> dict[str, dict]:
@@ -68,6 +106,8 @@ def front(runs: dict[str, dict]) -> dict:
         table[label] = {n: evaluation_changes(v) for n, v in evs.items()}
     meta = {
         n: {"weights": weights_changed(s), "method": s["config"]["method"],
+            "law": "velocity-error damping" if s["config"].get("damp_velocity_error")
+            else "paper's law",
             "train_loss": [s["train"]["loss"][0], min(s["train"]["loss"])]}
         for n, s in runs.items()
     }  # fmt: skip
@@ -82,7 +122,11 @@ def _cell(c: dict) -> str:
 
 def markdown(result: dict) -> str:
     names = list(result["runs"])
-    lines = []
+    against = f"the Table I of {result['baseline']}" if "baseline" in result else "its Table I"
+    lines = [f"Each run against {against}:"]
+    for n, r in result["runs"].items():
+        lines.append(f"- {n}: {r['method']}, {r['law']}, {r['weights']}; training loss "
+                     f"{r['train_loss'][0]:.3f} -> {r['train_loss'][1]:.3f}")  # fmt: skip
     for ev, table in result["evaluations"].items():
         lines += [f"\n{ev}:\n", "| metric | goal | " + " | ".join(
             f"{n} ({result['runs'][n]['weights']})" for n in names) + " |",
@@ -94,18 +138,31 @@ def markdown(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _load(folder: str | pathlib.Path) -> dict:
+    return json.loads((pathlib.Path(folder) / "summary.json").read_text())
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("runs", nargs="+", metavar="NAME=DIR")
     ap.add_argument("--out", type=pathlib.Path, required=True)
+    ap.add_argument("--baseline", type=pathlib.Path, metavar="DIR",
+                    help="measure every run against this run's Table I")  # fmt: skip
     a = ap.parse_args()
     runs = {}
     for item in a.runs:
         name, sep, folder = item.partition("=")
         if not sep:
             ap.error(f"runs are NAME=DIR, got {item!r}")
-        runs[name] = json.loads((pathlib.Path(folder) / "summary.json").read_text())
+        runs[name] = _load(folder)
+    if a.baseline:
+        try:
+            runs = {n: rebase(s, _load(a.baseline)) for n, s in runs.items()}
+        except ValueError as e:
+            ap.error(str(e))
     result = front(runs)
+    if a.baseline:
+        result["baseline"] = str(a.baseline)
     a.out.mkdir(parents=True, exist_ok=True)
     (a.out / "front.json").write_text(json.dumps(result, indent=1))
     plots.plot_front(result, [LABELS[k] for k in (*GOALS, *NO_LOWER)], a.out / "front.png")
