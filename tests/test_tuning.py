@@ -887,13 +887,19 @@ def test_optimize_gains_quick_defaults_and_overrides():
     )
 
 
-def test_front_tabulates_each_runs_changes_and_weights(tmp_path: pathlib.Path):
+def _front_script():
+    """tuning/front.py as a module (a script, not part of the package)."""
     import importlib.util
 
     path = pathlib.Path(__file__).resolve().parents[1] / "tuning" / "front.py"
     spec = importlib.util.spec_from_file_location("front", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
+    return mod
+
+
+def test_front_tabulates_each_runs_changes_and_weights(tmp_path: pathlib.Path):
+    mod = _front_script()
     keys = (*tuning.GOALS, *tuning.NO_LOWER)
 
     def ev(scale):  # two curvatures; tuned = Table I x scale on every metric
@@ -928,12 +934,7 @@ def test_front_rebases_runs_on_another_runs_table1():
     """--baseline: a run measured against another run's Table I (e.g. the paper's law for a
     run with an option outside it); its own Table I is ignored, a transfer the baseline
     lacks is dropped, and other held-out curvatures are refused."""
-    import importlib.util
-
-    path = pathlib.Path(__file__).resolve().parents[1] / "tuning" / "front.py"
-    spec = importlib.util.spec_from_file_location("front", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
+    mod = _front_script()
     keys = (*tuning.GOALS, *tuning.NO_LOWER)
 
     def cand(values):  # an `evaluate` output over two curvatures
