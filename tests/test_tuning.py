@@ -922,7 +922,8 @@ def test_front_tabulates_each_runs_changes_and_weights(tmp_path: pathlib.Path):
     assert out["runs"]["b"]["weights"] == "impact=3"
     held = out["evaluations"]["mjx loop, smooth contact, jax vision"]
     assert held["a"]["force_rmse_settled_n"] == {
-        "relative_change": pytest.approx(-0.4), "goal": -0.3, "met": True, "n_better": 2, "n": 2
+        "relative_change": pytest.approx(-0.4), "table1": 2.0, "tuned": pytest.approx(1.2),
+        "goal": -0.3, "met": True, "n_better": 2, "n": 2,
     }  # fmt: skip
     assert held["b"]["motion_mae_x_mm"]["n_better"] == 0 and not held["b"]["impact_peak_n"]["met"]
     assert held["b"]["tank_force_min_j"]["n_better"] == 2  # higher is better for the tanks
@@ -961,6 +962,9 @@ def test_front_rebases_runs_on_another_runs_table1():
     assert out["runs"]["vd"]["law"] == "velocity-error damping"
     with pytest.raises(ValueError, match="held-out curvatures"):
         mod.rebase(run, {"heldout": ev((2.0, 4.0), (2.0, 4.0), kinds=("step", "dip"))})
+    zero = ev((0.0, 0.0), (0.0, 0.002))  # Table I never loses contact, the tuned gains do
+    c = mod.evaluation_changes(zero)["contact_loss_fraction"]
+    assert c["relative_change"] is None and mod._cell(c) == "0 -> 0.001"
 
 
 def test_env_batch_gives_the_same_gradient_as_one_at_a_time():

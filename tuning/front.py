@@ -24,6 +24,7 @@ import argparse
 import copy
 import dataclasses
 import json
+import math
 import pathlib
 
 from vaufic_jax import plots
@@ -81,12 +82,15 @@ def rebase(summary: dict, baseline: dict) -> dict:
 
 def evaluation_changes(ev: dict) -> dict[str, dict]:
     """Per goal metric of one evaluation: the relative change of the mean, whether the goal
-    is met, and on how many curvatures the tuned gains are better (tanks: higher)."""
+    is met, and on how many curvatures the tuned gains are better (tanks: higher); no relative
+    change where Table I's mean is 0 (the contact loss: the cell shows both means)."""
     out = {}
     for k in (*GOALS, *NO_LOWER):
         g, d = ev["goals"][k], ev["tuned_minus_table1"][k]
         better = d["n_higher"] if k in NO_LOWER else d["n_lower"]
-        out[k] = {"relative_change": g.get("relative_change"), "goal": GOALS.get(k, 0.0),
+        rel = g.get("relative_change")
+        out[k] = {"relative_change": rel if rel is None or math.isfinite(rel) else None,
+                  "table1": g["table1"], "tuned": g["tuned"], "goal": GOALS.get(k, 0.0),
                   "met": g["met"], "n_better": better, "n": d["n"]}  # fmt: skip
     return out
 
@@ -116,7 +120,7 @@ def front(runs: dict[str, dict]) -> dict:
 
 def _cell(c: dict) -> str:
     if c["relative_change"] is None:
-        return "-"
+        return "-" if c.get("tuned") is None else f"{c['table1']:.2g} -> {c['tuned']:.2g}"
     return f"{100 * c['relative_change']:+.0f} % ({c['n_better']}/{c['n']})"
 
 
