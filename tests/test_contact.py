@@ -18,6 +18,7 @@ import sys
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
 import pytest
 from vaufic_jax.scenes import sampler, surfaces
@@ -464,6 +465,28 @@ def test_chatter_speed_sorts_candidates_of_several_runs_by_sliding_speed(tmp_pat
     cmd = [sys.executable, str(script), "--out", str(out), str(tmp_path)]
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=120)
     assert proc.returncode != 0 and "no chatter.json" in proc.stderr
+
+
+def test_pad_contact_probe_model_swaps_the_surface_geom_cone_and_friction():
+    """experiments/pad_contact.py: the plane lies at the flat surface's height, the cone and
+    the pads' sliding friction are set, and the scene's model is left as it was."""
+    sys.path.insert(0, str(CHATTER.parent))
+    try:
+        import pad_contact
+    finally:
+        sys.path.remove(str(CHATTER.parent))
+    s = surfaces.flat(0.02)
+    m = pad_contact.probe_model(s, "plane", "elliptic", 0.3)
+    g = mujoco.mj_name2id(m, mujoco.mjtObj.mjOBJ_GEOM, "surface")
+    assert m.geom_type[g] == mujoco.mjtGeom.mjGEOM_PLANE
+    h = float(surfaces.height_0(s, jnp.array([pad_contact.SURFACE_X_M, 0.0])))
+    assert m.geom_pos[g, 2] == pytest.approx(h) and h == pytest.approx(0.02, abs=1e-6)
+    assert m.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
+    np.testing.assert_array_equal(m.pair_friction[:, :2], 0.3)
+    base = pad_contact.probe_model(s, "hfield", "pyramidal", 0.5)
+    assert base.geom_type[g] == mujoco.mjtGeom.mjGEOM_HFIELD
+    assert base.opt.cone == robot.load_model().opt.cone == mujoco.mjtCone.mjCONE_PYRAMIDAL
+    np.testing.assert_array_equal(base.pair_friction, robot.load_model().pair_friction)
 
 
 @pytest.mark.slow

@@ -34,7 +34,9 @@
   wiping (t = 6-10 s): solref 0.003 1: out of contact 83 %, true normal-force peaks 403 N;
   0.01 1: 58 %, 127 N; 0.02 3 (impedance 0.5-0.95): 17 %, 37 N; this pad: 1.5 %, peaks 24 N,
   std 2.5 N for a 15 N command (the stiff two from a start 7 cm earlier on the path). Elliptic cones, 10 solver iterations or a faster observer
-  did not help.
+  did not remove the chatter: the elliptic cone lowers it by 40 % on the height field and
+  removes it on a plane, where the pyramidal cone alone still chatters (docs/contact.md,
+  "What makes it chatter").
 -->
 <mujoco model="vaufic_wiping_scene">
   <compiler angle="radian" autolimits="true"/>
