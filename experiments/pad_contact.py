@@ -6,10 +6,13 @@ prism contacts, the pyramidal friction cone, or both.
 Runs Table I on the held-out flat curvature in the C reference loop (float64, oracle vision,
 exact law, every 1 kHz step recorded) under the scene's MuJoCo contact and three changes of
 it: the surface as a MuJoCo plane at the flat surface's height (one contact per pad sphere,
-no triangle edges), the elliptic friction cone, and both. `--friction` adds runs at other
-sliding friction coefficients. Per run: the settled true-force error (RMSE, its part below
-5 Hz, peak frequency; `experiments/chatter.py`'s row), the fraction of samples with the pad
-off the surface and the pad's sliding speed. Writes DIR/pad_contact.{json,md}.
+no triangle edges), the elliptic friction cone, and both. `--friction` adds Table I runs at
+other sliding friction coefficients; `--gains NAME=PATH` (a summary.json or params.json, as
+chatter.py's) runs tuned gains beside Table I under the four contacts, to see whether a
+smooth-trained improvement holds under a MuJoCo contact that does not chatter. Per run: the
+settled true-force error (RMSE, its part below 5 Hz, peak frequency; `experiments/chatter.py`'s
+row), the fraction of samples with the pad off the surface, the pad's sliding speed, the
+motion error and the first-contact impact. Writes DIR/pad_contact.{json,md}.
 
 A plane is exact only for the flat kind, so this is a diagnosis, not a contact model for
 curved surfaces (docs/contact.md, "What makes it chatter").
@@ -26,10 +29,10 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 import jax
 import mujoco
 import numpy as np
-from chatter import env_row  # experiments/chatter.py: the same row
+from chatter import candidates, env_row  # experiments/chatter.py: the same row and gains
 from vaufic_jax.scenes import KINDS, surfaces
 
-from vaufic_jax import controller, robot, rollout
+from vaufic_jax import robot, rollout
 from vaufic_jax.policy import paper_policy
 from vaufic_jax.reference.loop import reference_rollout_like
 from vaufic_jax.tuning.problem import eval_config, scenes_from_seed
@@ -54,12 +57,11 @@ def probe_model(surface: surfaces.Surface, geom: str, cone: str, friction: float
     return m
 
 
-def run(scene: rollout.Scene, model, duration_s: float) -> dict:
-    """Table I in the C reference loop; chatter.py's row of its settled true-force error."""
+def run(params, scene: rollout.Scene, model, duration_s: float) -> dict:
+    """`params` in the C reference loop; chatter.py's row of its settled true-force error."""
     cfg = eval_config(duration_s=duration_s, vision="oracle", contact="mujoco")
     cfg = cfg.replace(record_every=1).validate()
-    out = reference_rollout_like(controller.make_params(), scene, paper_policy(), model=model,
-                                 config=cfg)  # fmt: skip
+    out = reference_rollout_like(params, scene, paper_policy(), model=model, config=cfg)
     fields = [f.name for f in rollout.Trajectory.__dataclass_fields__.values()]
     tr = rollout.Trajectory(**{k: out[k][None] for k in fields if k != "ledger"})
     row, _ = env_row(tr, 0, "flat", cfg.dt_s)
@@ -67,16 +69,19 @@ def run(scene: rollout.Scene, model, duration_s: float) -> dict:
 
 
 def markdown(rows: list[dict]) -> str:
-    lines = ["| surface geom | cone | friction | true force RMSE [N] | below 5 Hz [N] | peak [Hz] "
-             "| off surface | slide speed [mm/s] |", "|---|---|---|---|---|---|---|---|"]  # fmt: skip
+    lines = ["| gains | surface geom | cone | friction | true force RMSE [N] | below 5 Hz [N] "
+             "| peak [Hz] | off surface | slide speed [mm/s] | motion MAE x / y [mm] | impact [N] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]  # fmt: skip
     for r in rows:
+        head = f"| {r['gains']} | {r['geom']} | {r['cone']} | {r['friction']:g} |"
         if "true_total_rms_n" not in r:  # chatter.py's row of a run that never touched
-            lines.append(f"| {r['geom']} | {r['cone']} | {r['friction']:g} | no contact |||||")
+            lines.append(f"{head} no contact |||||||")
             continue
         lines.append(
-            f"| {r['geom']} | {r['cone']} | {r['friction']:g} | {r['true_total_rms_n']:.2f} | "
-            f"{r['true_slow_rms_n']:.2f} | {r['true_peak_hz']:.0f} | "
-            f"{100 * r['off_surface_fraction']:.1f} % | {r['slide_speed_mm_s']:.0f} |"
+            f"{head} {r['true_total_rms_n']:.2f} | {r['true_slow_rms_n']:.2f} | "
+            f"{r['true_peak_hz']:.0f} | {100 * r['off_surface_fraction']:.1f} % | "
+            f"{r['slide_speed_mm_s']:.0f} | {r['motion_mae_x_mm']:.1f} / "
+            f"{r['motion_mae_y_mm']:.1f} | {r['impact_peak_n']:.0f} |"
         )
     return "\n".join(lines)
 
@@ -87,23 +92,26 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=12.0, help="s per run")
     ap.add_argument("--friction", type=float, nargs="*", default=[],
                     help="more sliding friction coefficients (the scene's: 0.5)")  # fmt: skip
+    ap.add_argument("--gains", nargs="*", default=[], help="NAME=PATH of tuned gains")
     a = ap.parse_args()
+    params = candidates(argparse.Namespace(gains=a.gains, vary=[]))
     scenes, _, kinds = scenes_from_seed(HELDOUT_SEED, len(KINDS), stratify=True)
     scene = jax.tree.map(lambda x: x[kinds.index("flat")], scenes)
-    combos = list(itertools.product(("hfield", "plane"), ("pyramidal", "elliptic"), (0.5,)))
-    combos += [(g, c, mu) for mu in a.friction for g, c in (("plane", "pyramidal"),
-                                                              ("plane", "elliptic"))]  # fmt: skip
+    base = list(itertools.product(("hfield", "plane"), ("pyramidal", "elliptic"), (0.5,)))
+    runs = [(name, *c) for name in params for c in base]
+    runs += [("table1", g, c, mu) for mu in a.friction for g, c in (("plane", "pyramidal"),
+                                                                      ("plane", "elliptic"))]  # fmt: skip
     rows = []
-    for geom, cone, mu in combos:
-        row = run(scene, probe_model(scene.surface, geom, cone, mu), a.duration)
-        rows.append({"geom": geom, "cone": cone, "friction": mu, **row})
+    for name, geom, cone, mu in runs:
+        row = run(params[name], scene, probe_model(scene.surface, geom, cone, mu), a.duration)
+        rows.append({"gains": name, "geom": geom, "cone": cone, "friction": mu, **row})
         print(markdown(rows[-1:]).splitlines()[-1], flush=True)
     a.out.mkdir(parents=True, exist_ok=True)
     doc = {"kind": "flat", "heldout_seed": HELDOUT_SEED, "duration_s": a.duration,
-           "params": "Table I", "loop": "reference", "vision": "oracle", "rows": rows}  # fmt: skip
+           "gains": a.gains, "loop": "reference", "vision": "oracle", "rows": rows}  # fmt: skip
     (a.out / "pad_contact.json").write_text(json.dumps(doc, indent=1))
     (a.out / "pad_contact.md").write_text(
-        f"# The pad's chatter by contact setting (flat held-out curvature, Table I, "
+        f"# The pad's chatter by contact setting (flat held-out curvature, "
         f"{a.duration:g} s, C reference loop)\n\n{markdown(rows)}\n"
     )
     print(f"wrote {a.out}/pad_contact.json, pad_contact.md")
