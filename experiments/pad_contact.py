@@ -3,10 +3,11 @@ prism contacts, the pyramidal friction cone, or both.
 
     python experiments/pad_contact.py --out experiments/results/pad_contact
 
-Runs Table I on the held-out flat curvature in the C reference loop (float64, oracle vision,
-exact law, every 1 kHz step recorded) under the scene's MuJoCo contact and three changes of
-it: the surface as a MuJoCo plane at the flat surface's height (one contact per pad sphere,
-no triangle edges), the elliptic friction cone, and both. `--friction` adds Table I runs at
+Runs Table I on the held-out flat curvature in the C reference loop (float64; `--loop mjx`:
+the MJX loop, float32; oracle vision, exact law, every 1 kHz step recorded) under the
+scene's MuJoCo contact and three changes of it: the surface as a MuJoCo plane at the flat
+surface's height (one contact per pad sphere, no triangle edges), the elliptic friction
+cone, and both. `--friction` adds Table I runs at
 other sliding friction coefficients; `--gains NAME=PATH` (a summary.json or params.json, as
 chatter.py's) runs tuned gains beside Table I under the four contacts, to see whether a
 smooth-trained improvement holds under a MuJoCo contact that does not chatter. Per run: the
@@ -35,7 +36,7 @@ from vaufic_jax.scenes import KINDS, surfaces
 from vaufic_jax import robot, rollout
 from vaufic_jax.policy import paper_policy
 from vaufic_jax.reference.loop import reference_rollout_like
-from vaufic_jax.tuning.problem import eval_config, scenes_from_seed
+from vaufic_jax.tuning.problem import eval_config, make_rollout_batch, scenes_from_seed
 
 HELDOUT_SEED = 1  # the tuner's held-out set (TunerConfig.heldout_seed)
 SURFACE_X_M = 0.55  # the surface geom's base-frame x (wiping_scene.xml)
@@ -57,13 +58,18 @@ def probe_model(surface: surfaces.Surface, geom: str, cone: str, friction: float
     return m
 
 
-def run(params, scene: rollout.Scene, model, duration_s: float) -> dict:
-    """`params` in the C reference loop; chatter.py's row of its settled true-force error."""
+def run(params, scene: rollout.Scene, key, model, duration_s: float, loop: str) -> dict:
+    """`params` in the C reference loop or the MJX loop (one environment, `model` put on the
+    device); chatter.py's row of its settled true-force error."""
     cfg = eval_config(duration_s=duration_s, vision="oracle", contact="mujoco")
     cfg = cfg.replace(record_every=1).validate()
-    out = reference_rollout_like(params, scene, paper_policy(), model=model, config=cfg)
-    fields = [f.name for f in rollout.Trajectory.__dataclass_fields__.values()]
-    tr = rollout.Trajectory(**{k: out[k][None] for k in fields if k != "ledger"})
+    if loop == "mjx":
+        fn = make_rollout_batch(rollout.put_model(model), cfg, paper_policy(), env_batch=1)
+        tr = fn(params, *jax.tree.map(lambda a: a[None], (scene, key)))
+    else:
+        out = reference_rollout_like(params, scene, paper_policy(), model=model, config=cfg)
+        fields = [f.name for f in rollout.Trajectory.__dataclass_fields__.values()]
+        tr = rollout.Trajectory(**{k: out[k][None] for k in fields if k != "ledger"})
     row, _ = env_row(tr, 0, "flat", cfg.dt_s)
     return row
 
@@ -93,26 +99,29 @@ def main() -> None:
     ap.add_argument("--friction", type=float, nargs="*", default=[],
                     help="more sliding friction coefficients (the scene's: 0.5)")  # fmt: skip
     ap.add_argument("--gains", nargs="*", default=[], help="NAME=PATH of tuned gains")
+    ap.add_argument("--loop", choices=("reference", "mjx"), default="reference",
+                    help="the C reference loop (float64) or the MJX loop (float32)")  # fmt: skip
     a = ap.parse_args()
     params = candidates(argparse.Namespace(gains=a.gains, vary=[]))
-    scenes, _, kinds = scenes_from_seed(HELDOUT_SEED, len(KINDS), stratify=True)
-    scene = jax.tree.map(lambda x: x[kinds.index("flat")], scenes)
+    scenes, keys, kinds = scenes_from_seed(HELDOUT_SEED, len(KINDS), stratify=True)
+    scene, key = jax.tree.map(lambda x: x[kinds.index("flat")], (scenes, keys))
     base = list(itertools.product(("hfield", "plane"), ("pyramidal", "elliptic"), (0.5,)))
     runs = [(name, *c) for name in params for c in base]
     runs += [("table1", g, c, mu) for mu in a.friction for g, c in (("plane", "pyramidal"),
                                                                       ("plane", "elliptic"))]  # fmt: skip
     rows = []
     for name, geom, cone, mu in runs:
-        row = run(params[name], scene, probe_model(scene.surface, geom, cone, mu), a.duration)
+        model = probe_model(scene.surface, geom, cone, mu)
+        row = run(params[name], scene, key, model, a.duration, a.loop)
         rows.append({"gains": name, "geom": geom, "cone": cone, "friction": mu, **row})
         print(markdown(rows[-1:]).splitlines()[-1], flush=True)
     a.out.mkdir(parents=True, exist_ok=True)
     doc = {"kind": "flat", "heldout_seed": HELDOUT_SEED, "duration_s": a.duration,
-           "gains": a.gains, "loop": "reference", "vision": "oracle", "rows": rows}  # fmt: skip
+           "gains": a.gains, "loop": a.loop, "vision": "oracle", "rows": rows}  # fmt: skip
     (a.out / "pad_contact.json").write_text(json.dumps(doc, indent=1))
     (a.out / "pad_contact.md").write_text(
         f"# The pad's chatter by contact setting (flat held-out curvature, "
-        f"{a.duration:g} s, C reference loop)\n\n{markdown(rows)}\n"
+        f"{a.duration:g} s, {a.loop} loop)\n\n{markdown(rows)}\n"
     )
     print(f"wrote {a.out}/pad_contact.json, pad_contact.md")
 
