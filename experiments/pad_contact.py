@@ -7,10 +7,10 @@ Runs Table I on the held-out flat curvature in the C reference loop (float64; `-
 the MJX loop, float32; oracle vision, exact law, every 1 kHz step recorded) under the
 scene's MuJoCo contact and three changes of it: the surface as a MuJoCo plane at the flat
 surface's height (one contact per pad sphere, no triangle edges), the elliptic friction
-cone, and both. `--friction` adds Table I runs at
-other sliding friction coefficients; `--gains NAME=PATH` (a summary.json or params.json, as
-chatter.py's) runs tuned gains beside Table I under the four contacts, to see whether a
-smooth-trained improvement holds under a MuJoCo contact that does not chatter. Per run: the
+cone, and both. `--friction` adds Table I runs under the four at other sliding friction
+coefficients; `--gains NAME=PATH` (a summary.json or params.json, as chatter.py's) runs
+tuned gains beside Table I under the four, to see whether a smooth-trained improvement
+holds under a MuJoCo contact that does not chatter. Per run: the
 settled true-force error (RMSE, its part below 5 Hz, peak frequency; `experiments/chatter.py`'s
 row), the fraction of samples with the pad off the surface, the pad's sliding speed, the
 motion error and the first-contact impact. Writes DIR/pad_contact.{json,md}.
@@ -107,8 +107,7 @@ def main() -> None:
     scene, key = jax.tree.map(lambda x: x[kinds.index("flat")], (scenes, keys))
     base = list(itertools.product(("hfield", "plane"), ("pyramidal", "elliptic"), (0.5,)))
     runs = [(name, *c) for name in params for c in base]
-    runs += [("table1", g, c, mu) for mu in a.friction for g, c in (("plane", "pyramidal"),
-                                                                      ("plane", "elliptic"))]  # fmt: skip
+    runs += [("table1", g, c, mu) for mu in a.friction for g, c, _ in base]
     rows = []
     for name, geom, cone, mu in runs:
         model = probe_model(scene.surface, geom, cone, mu)
