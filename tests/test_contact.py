@@ -490,6 +490,24 @@ def test_pad_contact_probe_model_swaps_the_surface_geom_cone_and_friction():
 
 
 @pytest.mark.slow
+def test_pad_contact_cli_writes_a_row_per_setting(tmp_path):
+    """experiments/pad_contact.py end to end (2 s, C loop): Table I under the four contact
+    settings and one more friction, a row each in the json and the markdown."""
+    script = CHATTER.parent / "pad_contact.py"
+    cmd = [sys.executable, str(script), "--out", str(tmp_path), "--duration", "2",
+           "--friction", "1.0"]  # fmt: skip
+    proc = subprocess.run(cmd, capture_output=True, text=True, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    rows = json.loads((tmp_path / "pad_contact.json").read_text())["rows"]
+    settings = [(r["geom"], r["cone"], r["friction"]) for r in rows]
+    assert settings[:4] == [("hfield", "pyramidal", 0.5), ("hfield", "elliptic", 0.5),
+                            ("plane", "pyramidal", 0.5), ("plane", "elliptic", 0.5)]  # fmt: skip
+    assert len(rows) == 8 and all(r["gains"] == "table1" for r in rows)
+    md = (tmp_path / "pad_contact.md").read_text()
+    assert sum(ln.startswith("| table1 |") for ln in md.splitlines()) == 8
+
+
+@pytest.mark.slow
 def test_chatter_cli_splits_each_candidates_force_error(tmp_path):
     """experiments/chatter.py on one curvature: Table I and its damped variant, each env's
     bands and the files; the bands' squares add up to the total's (nearly orthogonal)."""
