@@ -67,9 +67,7 @@ def rebase(summary: dict, baseline: dict) -> dict:
     pairs = [(out[HELDOUT], baseline[HELDOUT])]
     pairs += [(v, base_transfer[e]) for e, v in out["transfer"].items()]
     for ev, base in pairs:
-        if ev["kinds"] != base["kinds"] or len(ev["tuned"]["per_env"]) != len(
-            base["table1"]["per_env"]
-        ):
+        if ev["kinds"] != base["kinds"]:  # one per_env row per kind
             raise ValueError(
                 f"the baseline's held-out curvatures {base['kinds']} are not the run's "
                 f"{ev['kinds']}: run both with the same --n-heldout and --heldout-seed"
@@ -160,8 +158,9 @@ def main() -> None:
             ap.error(f"runs are NAME=DIR, got {item!r}")
         runs[name] = _load(folder)
     if a.baseline:
+        baseline = _load(a.baseline)
         try:
-            runs = {n: rebase(s, _load(a.baseline)) for n, s in runs.items()}
+            runs = {n: rebase(s, baseline) for n, s in runs.items()}
         except ValueError as e:
             ap.error(str(e))
     result = front(runs)
