@@ -20,6 +20,7 @@ curved surfaces (docs/contact.md, "What makes it chatter").
 """
 
 import argparse
+import dataclasses
 import itertools
 import json
 import pathlib
@@ -58,20 +59,26 @@ def probe_model(surface: surfaces.Surface, geom: str, cone: str, friction: float
     return m
 
 
-def run(params, scene: rollout.Scene, key, model, duration_s: float, loop: str) -> dict:
-    """`params` in the C reference loop or the MJX loop (one environment, `model` put on the
-    device); chatter.py's row of its settled true-force error."""
+def runner(scene: rollout.Scene, key, model, duration_s: float, loop: str):
+    """params -> chatter.py's row of the settled true-force error, in the C reference loop or
+    the MJX loop (one environment, `model` put on the device and compiled once)."""
     cfg = eval_config(duration_s=duration_s, vision="oracle", contact="mujoco")
     cfg = cfg.replace(record_every=1).validate()
     if loop == "mjx":
         fn = make_rollout_batch(rollout.put_model(model), cfg, paper_policy(), env_batch=1)
-        tr = fn(params, *jax.tree.map(lambda a: a[None], (scene, key)))
+        batch = jax.tree.map(lambda a: a[None], (scene, key))
+
+        def trajectory(params):
+            return fn(params, *batch)
+
     else:
-        out = reference_rollout_like(params, scene, paper_policy(), model=model, config=cfg)
-        fields = [f.name for f in rollout.Trajectory.__dataclass_fields__.values()]
-        tr = rollout.Trajectory(**{k: out[k][None] for k in fields if k != "ledger"})
-    row, _ = env_row(tr, 0, "flat", cfg.dt_s)
-    return row
+        fields = [f.name for f in dataclasses.fields(rollout.Trajectory) if f.name != "ledger"]
+
+        def trajectory(params):
+            out = reference_rollout_like(params, scene, paper_policy(), model=model, config=cfg)
+            return rollout.Trajectory(**{k: out[k][None] for k in fields})
+
+    return lambda params: env_row(trajectory(params), 0, "flat", cfg.dt_s)[0]
 
 
 def markdown(rows: list[dict]) -> str:
@@ -108,10 +115,12 @@ def main() -> None:
     base = list(itertools.product(("hfield", "plane"), ("pyramidal", "elliptic"), (0.5,)))
     runs = [(name, *c) for name in params for c in base]
     runs += [("table1", g, c, mu) for mu in a.friction for g, c, _ in base]
-    rows = []
+    rows, runners = [], {}  # one runner (one compile) per contact setting
     for name, geom, cone, mu in runs:
-        model = probe_model(scene.surface, geom, cone, mu)
-        row = run(params[name], scene, key, model, a.duration, a.loop)
+        if (geom, cone, mu) not in runners:
+            model = probe_model(scene.surface, geom, cone, mu)
+            runners[geom, cone, mu] = runner(scene, key, model, a.duration, a.loop)
+        row = runners[geom, cone, mu](params[name])
         rows.append({"gains": name, "geom": geom, "cone": cone, "friction": mu, **row})
         print(markdown(rows[-1:]).splitlines()[-1], flush=True)
     a.out.mkdir(parents=True, exist_ok=True)
