@@ -18,16 +18,18 @@ import numpy as np
 
 
 def load(runs: list[pathlib.Path]) -> list[dict]:
-    """One row per candidate of each run: its label, means and per-curvature rows."""
+    """One row per candidate of each run: its label, its law, means and per-curvature rows."""
     rows = []
     for run in runs:
         doc = json.loads((run / "chatter.json").read_text())
         for name, c in doc["candidates"].items():
             if "slide_speed_mm_s" not in c["mean"]:
                 raise SystemExit(f"{run}: no sliding speed (a chatter.py run older than --omega)")
+            vd = bool(doc.get("damp_velocity_error"))
             label = f"{name}, {doc.get('omega_rad_s', 2.0):g} rad/s"
-            label += ", damping on xdot_d - xdot" if doc.get("damp_velocity_error") else ""
-            rows.append({"label": label, "mean": c["mean"], "per_env": c["per_env"]})
+            label += ", damping on xdot_d - xdot" if vd else ""
+            rows.append({"label": label, "damp_velocity_error": vd, "mean": c["mean"],
+                         "per_env": c["per_env"]})  # fmt: skip
     return sorted(rows, key=lambda r: r["mean"]["slide_speed_mm_s"])
 
 
@@ -59,7 +61,7 @@ def plot(path: pathlib.Path, rows: list[dict]) -> None:
     colors = plt.cm.tab20(np.linspace(0, 1, max(len(rows), 2)))
     for r, color in zip(rows, colors, strict=False):
         env = [e for e in r["per_env"] if not e["failed"]]
-        marker = "s" if "xdot_d" in r["label"] else "o"
+        marker = "s" if r["damp_velocity_error"] else "o"
         ax.plot(r["mean"]["slide_speed_mm_s"], r["mean"]["true_total_rms_n"], marker,
                 color=color, label=r["label"])  # fmt: skip
         ax.plot([e["slide_speed_mm_s"] for e in env], [e["true_total_rms_n"] for e in env],
