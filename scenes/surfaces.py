@@ -307,6 +307,36 @@ def normal_0(s: Surface, p_0: jax.Array) -> jax.Array:
     return normal(s, *_xy_of_p_0(p_0))
 
 
+CLOSEST_POINT_ITERATIONS = 3
+
+
+def closest_point_0(
+    s: Surface, p_0: jax.Array, n_iter: int = CLOSEST_POINT_ITERATIONS
+) -> tuple[jax.Array, jax.Array]:
+    """(the surface point nearest base-frame p_0 (3,), the upward unit normal there (3,)).
+
+    Fixed-point iteration from x_0 = p_xy: x_{j+1} = (p - e_j n(x_j))_xy with e_j =
+    (p - s(x_j)) . n(x_j), the foot of p on the tangent plane at x_j; s(x) = (x, h(x)). Exact
+    after one iteration on a plane. Near the foot each iteration shrinks the error by about
+    |e| kappa (e: p's distance to the surface, kappa: the curvature): 0.1 for a pad sphere
+    (e ~ 8 mm) on the limits' 80 mm radius, so 3 iterations leave a lateral error of ~4 um and
+    a distance error of ~1e-9 m. Where the curvature radius is below e (a step's tanh edge,
+    w = 1-3 mm) the nearest point need not be unique and the iteration need not converge: it
+    returns a surface point near p, not the nearest (docs/contact.md).
+    """
+
+    def point_and_normal(xy):  # s(x) in the base frame, n(x)
+        h, g = jax.value_and_grad(_height_xy, argnums=1)(s, xy)
+        n = jnp.concatenate([-g, jnp.ones((1,), g.dtype)]) / jnp.sqrt(1.0 + g @ g)
+        return jnp.concatenate([xy, h[None]]) + P_0_SURFACE, n
+
+    p_0 = jnp.asarray(p_0)
+    foot, n = point_and_normal(jnp.stack(_xy_of_p_0(p_0)))
+    for _ in range(n_iter):
+        foot, n = point_and_normal((p_0 - ((p_0 - foot) @ n) * n - P_0_SURFACE)[:2])
+    return foot, n
+
+
 @jax.jit
 def curvature_0(s: Surface, p_0: jax.Array) -> Curvature:
     """Curvatures below base-frame p_0, 1/m."""

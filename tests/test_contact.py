@@ -55,7 +55,7 @@ def _on_flat(depth_m, h=0.02, R=R_DOWN, v=np.zeros(6)):
 
 
 def test_table_and_config_validation():
-    assert set(contact.CONTACT_MODELS) == {"mujoco", "smooth"}
+    assert set(contact.CONTACT_MODELS) == {"mujoco", "mujoco_analytic", "smooth"}
     with pytest.raises(contact.ContactConfigError, match="mujoco"):
         contact.contact_model("rigid")
     with pytest.raises(rollout.LoopConfigError, match="contact must be one of"):
@@ -297,9 +297,13 @@ def test_static_compression_matches_the_mujoco_pad_in_the_closed_loop():
     contact model (C reference loop); the settled compressions agree within 20 %."""
     comp_mj, f_mj = _settled_compression("mujoco")
     comp_sm, f_sm = _settled_compression("smooth")
-    np.testing.assert_allclose([f_mj, f_sm], 15.0, atol=0.1)
+    comp_an, f_an = _settled_compression("mujoco_analytic")
+    np.testing.assert_allclose([f_mj, f_sm, f_an], 15.0, atol=0.1)
     assert abs(comp_mj / MUJOCO_PAD_COMPRESSION_M - 1) < 0.1  # the constant above is current
     assert abs(comp_sm / comp_mj - 1.0) < 0.2
+    # The same pad on one contact per sphere is softer than on the height field's 2-7
+    # coincident ones (measured: 1.88 against 0.63 mm; contact.mujoco_analytic's docstring).
+    assert 2.5 < comp_an / comp_mj < 3.5
 
 
 def test_joint_stops_push_back_beyond_the_range_and_match_numpy():

@@ -80,6 +80,21 @@ SMOOTH_FORCE_RTOL = 3e-3  # per sample over the whole run, relative to the peak 
 SMOOTH_TAU_RTOL = 5e-3
 SMOOTH_RHO_ATOL = 1e-3
 SMOOTH_ENERGY_ATOL_J = 5e-3
+# The "mujoco_analytic" contact (both loops collide each pad sphere with its tangent plane of
+# the analytic surface, numpy's and JAX's nearest point): no discrete contact set either, but
+# the contact force is the constraint solver's (4 Newton iterations, float32 against float64),
+# not a closed form. Measured over 2 s / 10 s: 9 / 21 um, the true force per sample in steady
+# contact 0.16 / 0.06 N (1.8e-3 / 8e-4 of the peak), torque 1.1e-4 / 6e-4 of its peak,
+# rho_align 1e-7 / 1e-4, tanks 0.1 / 0.3 mJ. Bounds ~5x that.
+ANALYTIC_POS_ATOL_M = 1e-4
+ANALYTIC_FORCE_ATOL_N = 0.5  # per sample, after the impact
+ANALYTIC_FORCE_RTOL = 1e-2  # per sample over the whole run, relative to the peak force
+ANALYTIC_TAU_RTOL = 5e-3
+ANALYTIC_RHO_ATOL = 1e-3
+ANALYTIC_ENERGY_ATOL_J = 2e-3
+# ... and it does not chatter: the true normal force's spread while wiping (measured 0.12 N
+# in both loops over 3-10 s; the height-field "mujoco" contact's: README, "Contact models").
+ANALYTIC_WIPING_FORCE_STD_N = 0.5
 # SO(3) in the numpy reference vs scipy (both float64).
 ROT_ATOL = 1e-12
 
@@ -236,6 +251,37 @@ def test_smooth_contact_loops_agree_with_velocity_error_damping():
 
 
 @pytest.mark.slow
+def _assert_analytic_loops_agree(mj, ref):
+    assert not ref["failed"] and not mj["failed"]
+    assert mj["in_contact"].mean() > 0.8
+    np.testing.assert_allclose(ref["p_0_ee"], mj["p_0_ee"], atol=ANALYTIC_POS_ATOL_M)
+    w = mj["t_s"] >= STEADY_FROM_S
+    for k in ("f_true_ee", "f_ext_ee"):
+        assert _max_rel(ref[k][:, :3], mj[k][:, :3]) < ANALYTIC_FORCE_RTOL, k
+        np.testing.assert_allclose(ref[k][w, :3], mj[k][w, :3], atol=ANALYTIC_FORCE_ATOL_N)
+    assert _max_rel(ref["tau_nm"], mj["tau_nm"]) < ANALYTIC_TAU_RTOL
+    np.testing.assert_allclose(ref["rho_align"], mj["rho_align"], atol=ANALYTIC_RHO_ATOL)
+    for k in ("S_ti_j", "S_tf_j"):
+        np.testing.assert_allclose(ref[k], mj[k], atol=ANALYTIC_ENERGY_ATOL_J)
+
+
+def test_mujoco_analytic_loops_agree_through_impact():
+    """contact="mujoco_analytic", 2 s from free flight through the impact."""
+    _assert_analytic_loops_agree(*_run_both(2.0, 1, contact="mujoco_analytic"))
+
+
+@pytest.mark.slow
+def test_mujoco_analytic_loops_agree_while_wiping_without_chatter():
+    """contact="mujoco_analytic", 10 s into the wiping: the loops agree, and in both the pad
+    stays on the surface with a steady true force (no chatter)."""
+    mj, ref = _run_both(10.0, 10, contact="mujoco_analytic")
+    _assert_analytic_loops_agree(mj, ref)
+    w = mj["t_s"] >= 3.0
+    for tr in (mj, ref):
+        assert tr["in_contact"][w].all()
+        assert tr["f_true_ee"][w, 2].std() < ANALYTIC_WIPING_FORCE_STD_N
+
+
 def test_long_horizon_summary_metrics():
     """10 s: the robot presses, rho_align rises to 1 (~8 s) and the wiping motion starts."""
     mj, ref = _run_both(10.0, 10)

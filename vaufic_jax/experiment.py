@@ -116,7 +116,7 @@ def run(
     """One run of the experiment on `surface`: (trajectory, C model, host vision stats or None).
 
     vision: "open3d" (host pipeline beside the loop, as in the paper), "jax", "oracle", "none".
-    contact: a model of `contact.CONTACT_MODELS` ("smooth" or "mujoco").
+    contact: a model of `contact.CONTACT_MODELS` ("smooth", "mujoco" or "mujoco_analytic").
     policy: a `policy.WipingPolicy` (default: the paper's).
     """
     from vaufic_jax import controller, rollout, rollout_host

@@ -8,6 +8,7 @@ inside the function). It is a `lax.scan`, so it jits, vmaps and differentiates.
 
 One step:
     fwd_position, fwd_velocity          kinematics, M, collisions, qfrc_bias at q_k, qd_k
+                                        (the contact model's fwd_position)
     sense                               p, R, J, Lambda; f_ext from the momentum observer
     vision (every `vision_period_steps`) capture a frame, release it `latency` later
     controller.step                     tau_k
@@ -57,8 +58,10 @@ class LoopConfig:
       the tool, `vision.oracle`, no camera: for fast batched studies), "none", or "external" (a host pipeline, e.g.
       Open3D, sets the held output between chunks).
     contact: a model of `contact.CONTACT_MODELS`: "mujoco" (MJX's constraint contact of the
-      pad spheres with the height field) or "smooth" (a penalty contact of the pad face with
-      the analytic surface; `smooth_contact` holds its parameters). docs/contact.md.
+      pad spheres with the height field), "mujoco_analytic" (the same solver and pad, each
+      sphere against the analytic surface's tangent plane, elliptic cone) or "smooth" (a
+      penalty contact of the pad face with the analytic surface; `smooth_contact` holds its
+      parameters). docs/contact.md.
     vision_period_steps / vision_latency_steps: the paper's 3 FPS and 300 ms at 1 kHz
       (333 steps = 3.003 FPS). The output a frame gives is held from capture + latency until
       the next frame's release; before the first release theta = l_s = 0.
@@ -210,7 +213,7 @@ def _sense_kinematics(m, d):
 def init_carry(params, scene: Scene, policy, key, m: mjx.Model, config: LoopConfig) -> _Carry:
     d = mjx.make_data(m)
     d = d.replace(qpos=d.qpos.at[: robot.N_JOINTS].set(scene.q0))
-    d = mjx.fwd_position(m, d)
+    d = contact_model(config.contact).fwd_position(m, d, scene.surface)
     ids = robot.robot_ids(m)
     p, R = d.site_xpos[ids.ee_site], d.site_xmat[ids.ee_site].reshape(3, 3)
     ctrl = controller_init(params, p, R, policy)
@@ -233,7 +236,7 @@ def _env_step(params, scene, policy, key, m, config: LoopConfig, carry: _Carry):
     k = carry.k
     dt = config.dt_s
 
-    d = mjx.fwd_position(m, d0)
+    d = contact_model(config.contact).fwd_position(m, d0, scene.surface)
     d = mjx.fwd_velocity(m, d)
     p, R, J, Lam, v = _sense_kinematics(m, d)
     f_ext_ee = sensing.f_ext_by_robot_ee(R, J, carry.obs.r)

@@ -70,6 +70,17 @@
           contype="0" conaffinity="0"/>
     <geom name="surface" type="hfield" hfield="surface" pos="0.55 0 0" material="surface_mat"
           contype="0" conaffinity="0" condim="3" friction="0.5 0.005 0.0001"/>
+    <!-- The "mujoco_analytic" contact's tangent planes, one per pad sphere (vaufic_jax/contact/
+         mujoco_analytic.py): that model points the pad pairs at them and moves each, every
+         step, to the analytic surface's tangent plane at its sphere's closest point. Inert
+         otherwise: no pair names them, contype = conaffinity = 0, group 5 and alpha 0 (not
+         rendered, not seen by mj_ray). -->
+    <geom name="pad_0_plane" type="plane" size="0 0 1" rgba="0 0 0 0" group="5" contype="0"
+          conaffinity="0"/>
+    <geom name="pad_1_plane" type="plane" size="0 0 1" rgba="0 0 0 0" group="5" contype="0"
+          conaffinity="0"/>
+    <geom name="pad_2_plane" type="plane" size="0 0 1" rgba="0 0 0 0" group="5" contype="0"
+          conaffinity="0"/>
     <!-- Third-person view of the robot and the surface (for videos). -->
     <camera name="overview" pos="1.35 -1.05 0.85" xyaxes="0.7593 0.6508 0  -0.2768 0.323 0.905"
             fovy="45"/>

@@ -111,8 +111,10 @@ class BatchConfig:
     record_every: the trajectory (on the device only) keeps every n-th 1 kHz step; metrics and
       limit checks see these samples.
     contact: the loop's pad-surface contact model (`contact.CONTACT_MODELS`: "mujoco", the
-      MJX constraint contact of the pad spheres with the height field; "smooth", a penalty
-      contact of the pad face with the analytic surface); smooth_contact: its parameters.
+      MJX constraint contact of the pad spheres with the height field; "mujoco_analytic", the
+      same with each sphere against the analytic surface's tangent plane and the elliptic
+      cone; "smooth", a penalty contact of the pad face with the analytic surface);
+      smooth_contact: its parameters.
       The start pose's contact check follows the same model.
     options: the controller's static switches (ablations, smooth law).
     params: controller parameters (None: Table I, `make_params()`).

@@ -22,7 +22,10 @@ pose). Its inputs never depend on its chunk, its position in it, or n.
   "mujoco": the MJX collider (`mjx.collision`, the loop's own contacts) on the environment's
   height field at q0 finds no pad sphere penetrating, the same check as the C `mj_forward` +
   `ncon` before; `start_pad_clearance_m` is then the smallest distance of a pad sphere to the
-  analytic surface (tangent-plane estimate). "smooth": every point of the smooth model's pad
+  analytic surface (tangent-plane estimate). "mujoco_analytic": every pad sphere is clear of
+  the analytic surface (its distance to the nearest surface point, `surfaces.
+  closest_point_0`, the geometry that model collides); the clearance is the smallest such
+  distance. "smooth": every point of the smooth model's pad
   face is above the analytic surface; `start_pad_clearance_m` is their smallest clearance.
 Setup failures are data, not exceptions: `setup_code` is a bitmask of SETUP_REASONS (0: ok),
 and the environment stays in its row. With resample_attempts = k > 0, a failed environment
@@ -175,6 +178,21 @@ def _start_contact_mujoco(m: mjx.Model, surface: Surface, q: jax.Array, _params)
     return touching, jnp.min(jax.vmap(clearance)(c))
 
 
+def _start_contact_mujoco_analytic(m: mjx.Model, surface: Surface, q: jax.Array, _params):
+    """(a pad sphere reaches the analytic surface at q, the smallest sphere-surface distance,
+    m: as contact.mujoco_analytic collides them)."""
+    ids = robot.robot_ids(m)
+    d = mjx.make_data(m)
+    d = mjx.kinematics(m, d.replace(qpos=d.qpos.at[: robot.N_JOINTS].set(q)))
+
+    def distance(c):
+        foot, n = surfaces.closest_point_0(surface, c)
+        return (c - foot) @ n - robot.PAD_SPHERE_RADIUS_M
+
+    dist = jax.vmap(distance)(d.geom_xpos[jnp.asarray(ids.pad_geoms)])
+    return jnp.any(dist < 0.0), jnp.min(dist)
+
+
 def _start_contact_smooth(m: mjx.Model, surface: Surface, q: jax.Array, params):
     """(a point of the smooth model's pad face is at or below the surface at q, the smallest
     clearance of its points, m: minus the model's penetration)."""
@@ -189,7 +207,11 @@ def _start_contact_smooth(m: mjx.Model, surface: Surface, q: jax.Array, params):
 
 # The start-contact check of each contact model (`LoopConfig.contact`): the geometry that
 # model's loop collides.
-START_CONTACT = {"mujoco": _start_contact_mujoco, "smooth": _start_contact_smooth}
+START_CONTACT = {
+    "mujoco": _start_contact_mujoco,
+    "mujoco_analytic": _start_contact_mujoco_analytic,
+    "smooth": _start_contact_smooth,
+}
 
 
 def setup(

@@ -2,11 +2,14 @@
 
     CONTACT_MODELS["mujoco"]   MuJoCo/MJX constraint contact of the pad spheres with the
                                height field (`mujoco_contact`)
+    CONTACT_MODELS["mujoco_analytic"]   the same solver and pad, each sphere against the
+                               analytic surface's tangent plane at its nearest point, elliptic
+                               cone (`mujoco_analytic`)
     CONTACT_MODELS["smooth"]   a smooth penalty contact of the pad face with the analytic
                                surface, applied as an external force (`smooth`)
     contact_model(name) -> ContactModel     (raises ContactConfigError)
 
-`rollout._env_step` calls `model.step(...)` once per step: it applies the contact, advances
+`rollout._env_step` calls `model.fwd_position(...)` and `model.step(...)` once per step: it applies the contact, advances
 MJX and returns the true contact wrench (`types.ContactModel`). Choosing between them:
 docs/contact.md.
 """
@@ -16,7 +19,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from mujoco import mjx
 
-from vaufic_jax.contact import mujoco_contact, smooth
+from vaufic_jax.contact import mujoco_analytic, mujoco_contact, smooth
 from vaufic_jax.contact.smooth import SmoothContactParams
 from vaufic_jax.contact.types import ContactConfigError, ContactModel
 from vaufic_jax.robot import N_JOINTS
@@ -29,6 +32,11 @@ def advance(m: mjx.Model, d: mjx.Data) -> mjx.Data:
     d = mjx.fwd_acceleration(m, d)
     d = mjx.solve(m, d) if d._impl.efc_J.size else d.replace(qacc=d.qacc_smooth)
     return mjx.euler(m, d)
+
+
+def _fwd_position(m, d, surface):
+    del surface
+    return mjx.fwd_position(m, d)
 
 
 def _mujoco_step(m, d, surface, kin, params):
@@ -52,12 +60,22 @@ CONTACT_MODELS: dict[str, ContactModel] = {
         name="mujoco",
         summary="MuJoCo's pad-sphere vs height-field constraint contact (compliant pad)",
         prepare=mujoco_contact.prepare,
+        fwd_position=_fwd_position,
+        step=_mujoco_step,
+    ),
+    "mujoco_analytic": ContactModel(
+        name="mujoco_analytic",
+        summary="MuJoCo's constraint contact of the pad spheres with the analytic surface "
+        "(tangent planes at the nearest points, elliptic cone)",
+        prepare=mujoco_analytic.prepare,
+        fwd_position=mujoco_analytic.fwd_position,
         step=_mujoco_step,
     ),
     "smooth": ContactModel(
         name="smooth",
         summary="smooth Hunt-Crossley penalty of the pad face on the analytic surface",
         prepare=smooth.prepare,
+        fwd_position=_fwd_position,
         step=_smooth_step,
     ),
 }

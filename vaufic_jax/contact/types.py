@@ -20,6 +20,8 @@ class ContactModel:
     """A pad-surface contact model.
 
     prepare(m) -> m: the MJX model this contact runs on (MuJoCo contact on or off).
+    fwd_position(m, d, surface) -> d: mjx.fwd_position as this contact needs it (the loop's
+      position stage: kinematics, inertia, collision, constraint rows).
     step(m, d, surface, kin, params) -> (d_next, f_true_0): one physics step from `d` (after
       fwd_position/fwd_velocity and with d.ctrl set): the contact's forces, MJX's actuation,
       acceleration, constraint solve and Euler integration; f_true_0 (6,) is the true wrench
@@ -30,4 +32,5 @@ class ContactModel:
     name: str
     summary: str
     prepare: Callable[[mjx.Model], mjx.Model]
+    fwd_position: Callable[..., mjx.Data]
     step: Callable[..., tuple[mjx.Data, jax.Array]]

@@ -22,7 +22,10 @@ mode: normal into the surface, l_s = 0), "none" keeps theta = l_s = 0. A frame i
 captured at k % period == 0 and released at capture + latency.
 
 Contact: "mujoco" is C MuJoCo's collision of the pad spheres with the height field (MJX has
-its own, with 2-3 duplicate contacts per sphere); "smooth" switches MuJoCo's contact and joint limits
+its own, with 2-3 duplicate contacts per sphere); "mujoco_analytic" moves each pad sphere's
+plane to the surface's tangent plane at its nearest point before mj_fwdPosition (numpy's
+nearest point, `numpy_contact.closest_point_0`) and lets C MuJoCo collide and solve, as
+`contact.mujoco_analytic` does in MJX; "smooth" switches MuJoCo's contact and joint limits
 off (contact.smooth.DISABLED) and applies `numpy_contact`'s wrench and joint stops (the
 smooth model written again in numpy) as qfrc_applied = J^T w + tau_stops before the step,
 as `contact.smooth` does in the MJX loop.
@@ -45,7 +48,7 @@ import mujoco
 import numpy as np
 
 from vaufic_jax import robot
-from vaufic_jax.contact import CONTACT_MODELS, SmoothContactParams
+from vaufic_jax.contact import CONTACT_MODELS, SmoothContactParams, mujoco_analytic
 from vaufic_jax.contact import smooth as smooth_contact_model
 from vaufic_jax.contact.smooth import DEFAULT_PARAMS as DEFAULT_SMOOTH_CONTACT
 from vaufic_jax.controller import ControllerOptions, ControllerParams
@@ -101,6 +104,24 @@ def _contact_wrench_0(m: mujoco.MjModel, d: mujoco.MjData, pads: np.ndarray, ee:
         F += f_on_robot
         Mo += np.cross(c.pos - p_ee, f_on_robot) + t_on_robot
     return -np.concatenate([F, Mo])
+
+
+def plane_placer(m: mujoco.MjModel, S: dict[str, float]):
+    """d -> None: the "mujoco_analytic" contact's planes moved, on `m`, to the surface's tangent
+    planes at the pad spheres' nearest points at d.qpos (contact.mujoco_analytic.fwd_position,
+    with the numpy nearest point)."""
+    planes = list(mujoco_analytic.plane_geoms(m))
+    pads = list(robot.robot_ids(m).pad_geoms)
+
+    def place(d: mujoco.MjData) -> None:
+        mujoco.mj_kinematics(m, d)
+        foot_0, n_0 = numpy_contact.closest_point_0(
+            S, d.geom_xpos[pads], surfaces.CLOSEST_POINT_ITERATIONS
+        )
+        m.geom_pos[planes] = foot_0
+        m.geom_quat[planes] = mujoco_analytic.quat_z_to(n_0, np)
+
+    return place
 
 
 def reference_rollout(
@@ -163,6 +184,10 @@ def reference_rollout(
     if smooth:
         m = smooth_contact_model.prepare_c_model(m)
     S = npc.as_float64_dict(surface)
+    place_planes = lambda d: None  # noqa: E731
+    if contact == "mujoco_analytic":
+        m = mujoco_analytic.prepare_c_model(m)
+        place_planes = plane_placer(m, S)
     ids = robot.robot_ids(m)
     ee, pads = ids.ee_site, np.asarray(ids.pad_geoms)
     P = npc.as_float64_dict(params)
@@ -182,6 +207,7 @@ def reference_rollout(
 
     d = mujoco.MjData(m)
     d.qpos[:nj] = q0
+    place_planes(d)
     mujoco.mj_fwdPosition(m, d)
     p, R = d.site_xpos[ee].copy(), d.site_xmat[ee].reshape(3, 3).copy()
     st = npc.init(P, p, R, pol)
@@ -206,6 +232,7 @@ def reference_rollout(
             continue
         q_k = d.qpos[:nj].copy()
         qd_k = d.qvel[:nj].copy()
+        place_planes(d)
         mujoco.mj_fwdPosition(m, d)
         mujoco.mj_fwdVelocity(m, d)
         p, R = d.site_xpos[ee].copy(), d.site_xmat[ee].reshape(3, 3).copy()

@@ -1,7 +1,9 @@
-"""The smooth pad-surface contact (vaufic_jax.contact.smooth) in plain float64 numpy.
+"""The contact models' surface geometry in plain float64 numpy: the smooth pad-surface contact
+(vaufic_jax.contact.smooth) and the closest points of the "mujoco_analytic" contact.
 
     surface_height_derivatives(S, x, y) -> (h, grad h, Hessian h)   the surface of scenes.surfaces
     penetration_and_gradient(S, p_0) -> (delta, grad delta)
+    closest_point_0(S, p_0, n_iter) -> (foot, normal)    the "mujoco_analytic" contact's planes
     contact_wrench_on_robot_0(C, S, p_0_ee, R_0_ee, v_0_ee) -> (6,)
 
 S is the surface as a dict of float64 scalars (numpy_controller.as_float64_dict of a
@@ -91,6 +93,25 @@ def penetration_and_gradient(S: dict[str, Any], p_0: np.ndarray) -> tuple[np.nda
     n_z = 1.0 / np.sqrt(1.0 + (g * g).sum(-1))
     d_xy = n_z[:, None] * g - (gap * n_z**3)[:, None] * np.einsum("nij,nj->ni", H, g)
     return gap * n_z, np.column_stack([d_xy, -n_z])
+
+
+def closest_point_0(
+    S: dict[str, Any], p_0: np.ndarray, n_iter: int
+) -> tuple[np.ndarray, np.ndarray]:
+    """(the surface points nearest base-frame points p_0 (n, 3), the upward unit normals there
+    (n, 3)): `n_iter` steps of x <- (p - ((p - s(x)) . n(x)) n(x))_xy from x = p_xy, the
+    fixed-point iteration of scenes.surfaces.closest_point_0."""
+
+    def point_and_normal(xy):
+        h, g, _ = surface_height_derivatives(S, xy[:, 0], xy[:, 1])
+        n = np.column_stack([-g, np.ones(len(h))]) / np.sqrt(1.0 + (g * g).sum(1))[:, None]
+        return np.column_stack([xy, h]) + P_0_SURFACE, n
+
+    foot, n = point_and_normal(p_0[:, :2] - P_0_SURFACE[:2])
+    for _ in range(n_iter):
+        e = ((p_0 - foot) * n).sum(1)
+        foot, n = point_and_normal((p_0 - e[:, None] * n)[:, :2] - P_0_SURFACE[:2])
+    return foot, n
 
 
 def joint_stop_torque(
