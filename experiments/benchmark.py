@@ -20,7 +20,8 @@ for each contact model of --contact (contact.CONTACT_MODELS; both by default):
   constant, and from the start (out of contact) with gravity compensation. For "smooth" the
   model has MuJoCo's constraints switched off, as the loop does, so the ceiling leaves out the
   contact law itself (open-loop controls cannot apply a state-dependent force): it is an
-  upper bound of what C could do;
+  upper bound of what C could do. For "mujoco_analytic" the pad spheres' planes stay at the
+  reference's final tangent planes (open-loop physics cannot move them);
   The reference and the ceiling in contact are timed before and after the sweep; the
   summary divides by the faster of the two (the machine's load may change meanwhile);
 - the profile at the best batch: mjx.step alone (a vmapped scan with constant torque, from
@@ -60,9 +61,11 @@ import numpy as np
 from mujoco import mjx
 
 from vaufic_jax import controller, experiment, report, rollout
-from vaufic_jax.contact import CONTACT_MODELS, contact_model, smooth
+from vaufic_jax.contact import CONTACT_MODELS, contact_model, mujoco_analytic, smooth
 from vaufic_jax.policy import paper_policy
+from vaufic_jax.reference import numpy_controller as npc
 from vaufic_jax.reference import reference_rollout_like
+from vaufic_jax.reference.loop import plane_placer
 
 CPU_BATCHES = "1,4,16,64,256"
 GPU_BATCHES = "1,4,16,64,256,1024,4096,16384"
@@ -150,9 +153,20 @@ def _setup(duration_s: float, vision: str, contact: str):
     return cm, scene, controller.make_params(), paper_policy(), cfg
 
 
-def _c_model(cm: mujoco.MjModel, contact: str) -> mujoco.MjModel:
-    """The C model the contact mode's physics runs on (contact.smooth.prepare's C twin)."""
-    return smooth.prepare_c_model(cm) if contact == "smooth" else cm
+def _c_model(cm: mujoco.MjModel, contact: str, scene=None, qpos=None) -> mujoco.MjModel:
+    """The C model the contact mode's physics runs on (the contact's C `prepare`). For
+    "mujoco_analytic" the planes are placed once, at the tangent planes of `scene`'s surface
+    under the pad at `qpos`, and stay there: open-loop physics leaves the placement out, as
+    it leaves the smooth contact's law out."""
+    if contact == "smooth":
+        return smooth.prepare_c_model(cm)
+    if contact != "mujoco_analytic":
+        return cm
+    c = mujoco_analytic.prepare_c_model(cm)
+    d = mujoco.MjData(c)
+    d.qpos[: len(qpos)] = qpos
+    plane_placer(c, npc.as_float64_dict(scene.surface))(d)
+    return c
 
 
 def _batched(tree, n: int):
@@ -206,8 +220,9 @@ def worker_profile(args, rounds: int = 2) -> dict:
     size, timed in alternation in one process (so both see the same machine load), from the
     contact state and from the free start state in args.state."""
     loop_fn, loop_inputs, cm, cfg = _loop_program(args)
-    m = rollout.put_model(_c_model(cm, args.contact))
     states = json.loads(pathlib.Path(args.state).read_text())
+    scene = _setup(args.duration, args.vision, args.contact)[1]
+    m = rollout.put_model(_c_model(cm, args.contact, scene, states["contact"]["qpos"]))
 
     def data(st):
         d = mjx.make_data(m)
@@ -391,13 +406,13 @@ def plot(out: dict, path: pathlib.Path) -> None:
 def measure_mode(args, contact: str, batches: list[int]) -> dict:
     """Reference, C ceiling, MJX sweep and profile for one contact model."""
     cm, scene, params, policy, cfg = _setup(args.duration, args.vision, contact)
-    c_cm = _c_model(cm, contact)
     args.contact = contact  # the workers' flag
     print(f"[{contact}] reference loop ({cfg.n_steps} steps) ...", flush=True)
     ref, ref_traj = measure_reference(cm, scene, params, policy, cfg)
     print(f"  {ref['steps_per_s']:,.0f} steps/s ({ref['us_per_step']:.0f} us/step)", flush=True)
 
     q_contact, tau_contact = ref_traj["q"][-1], ref_traj["tau_nm"][-1]
+    c_cm = _c_model(cm, contact, scene, q_contact)
     d0 = mujoco.MjData(c_cm)
     d0.qpos[: len(scene.q0)] = np.asarray(scene.q0)
     mujoco.mj_forward(c_cm, d0)
