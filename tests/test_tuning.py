@@ -14,6 +14,8 @@ import itertools
 import json
 import math
 import pathlib
+import subprocess
+import sys
 
 import vaufic_jax  # noqa: F401  (first: XLA flags)
 
@@ -979,6 +981,51 @@ def test_env_batch_gives_the_same_gradient_as_one_at_a_time():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-6)
     with pytest.raises(tuning.TuningError, match="env_batch"):
         tuning.TunerConfig(env_batch=0).validate()
+
+
+def _add_transfer(args):
+    script = pathlib.Path(__file__).resolve().parents[1] / "tuning" / "add_transfer.py"
+    return subprocess.run(
+        [sys.executable, str(script), *args], capture_output=True, text=True, timeout=600
+    )
+
+
+def _tiny_run(path: pathlib.Path) -> pathlib.Path:
+    """An optimize_gains.py folder whose summary has what add_transfer.py reads: one held-out
+    curvature of 0.3 s, tuned gains, and a transfer to keep."""
+    cfg = tuning.TunerConfig(n_heldout=1, eval_duration_s=0.3, vision="oracle")
+    path.mkdir()
+    summary = {"config": cfg.to_json(), "tuned": {"C_m": 1.2}, "transfer": {"kept": {}}}
+    (path / "summary.json").write_text(json.dumps(summary))
+    return path
+
+
+def test_add_transfer_refuses_bad_runs_and_contacts_before_evaluating(tmp_path):
+    run = _tiny_run(tmp_path / "run")
+    before = (run / "summary.json").read_text()
+    for args, msg in (
+        ([str(run)], "give --contact"),
+        (["--contact", "rigid", str(run)], "rigid"),
+        (["--contact", "smooth", str(run), str(tmp_path / "none")], "none/summary.json"),
+    ):
+        out = _add_transfer(args)
+        assert out.returncode == 2 and msg in out.stderr, out.stderr
+    assert (run / "summary.json").read_text() == before  # nothing evaluated or written
+
+
+@pytest.mark.slow
+def test_add_transfer_adds_entries_and_keeps_the_rest(tmp_path):
+    run = _tiny_run(tmp_path / "run")
+    out = _add_transfer(["--contact", "mujoco_analytic", str(run)])
+    assert out.returncode == 0, out.stderr
+    s = json.loads((run / "summary.json").read_text())
+    assert set(s["transfer"]) == {"kept", "mujoco_analytic"}
+    entry = s["transfer"]["mujoco_analytic"]
+    assert entry["contact"] == "mujoco_analytic" and entry["loop"] == "mjx"
+    assert entry["machine"]["cores"] >= 1
+    assert set(tuning.GOALS) <= set(entry["goals"])
+    assert entry["table1"]["summary"]["impact_peak_n"]["mean"] > 0  # it touched the surface
+    assert s["tuned"] == {"C_m": 1.2} and s["config"]["n_heldout"] == 1
 
 
 @pytest.mark.slow

@@ -209,14 +209,9 @@ def main() -> None:
         summary["heldout"] = ho = tuning.compare(cfg, table1, res.best_params)
         summary["heldout"]["wall_s"] = time.perf_counter() - t1
         plots.plot_heldout(ho, ("table1", "tuned"), a.out / "heldout.png", cfg.eval_duration_s)
-        summary["transfer"] = {
-            c: tuning.compare(cfg, table1, res.best_params, contact=c) for c in a.transfer_contact
-        }
-        for c in a.transfer_reference:  # the reference loop runs oracle vision only
-            for loop in ("mjx", "reference"):
-                summary["transfer"][f"{loop}_oracle_{c}"] = tuning.compare(
-                    cfg, table1, res.best_params, contact=c, vision="oracle", loop=loop
-                )
+        summary["transfer"] = tuning.transfers(
+            cfg, table1, res.best_params, a.transfer_contact, a.transfer_reference
+        )
         for name, h in {ho["contact"]: ho, **summary["transfer"]}.items():
             print(f"held-out, {name} contact:")
             for k, g in h["goals"].items():

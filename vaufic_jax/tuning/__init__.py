@@ -48,6 +48,7 @@ from vaufic_jax.tuning.heldout import (
     heldout,
     paired,
     spread,
+    transfers,
 )
 from vaufic_jax.tuning.loss import (
     RELATIVE_FLOORS,
@@ -139,6 +140,7 @@ __all__ = [
     "train_model",
     "training_data",
     "training_loss",
+    "transfers",
     "tune",
     "tune_adam",
     "tune_cmaes",

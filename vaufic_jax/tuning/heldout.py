@@ -256,3 +256,23 @@ def compare(
         "tuned_minus_table1": paired(ho["table1"], ho["tuned"]),
         "goals": goals(ho["table1"], ho["tuned"]),
     }
+
+
+def transfers(
+    cfg: TunerConfig,
+    table1: ControllerParams,
+    tuned: ControllerParams,
+    contacts: Sequence[str] = (),
+    reference_contacts: Sequence[str] = (),
+) -> dict[str, Any]:
+    """A run's "transfer" entries: `compare` under each contact model of `contacts` (the
+    run's held-out vision), and for each of `reference_contacts` the MJX loop and the C
+    reference loop with oracle vision, "mjx_oracle_<c>" and "reference_oracle_<c>" (the
+    reference loop has no depth camera)."""
+    out = {c: compare(cfg, table1, tuned, contact=c) for c in contacts}
+    for c in reference_contacts:
+        for loop in ("mjx", "reference"):
+            out[f"{loop}_oracle_{c}"] = compare(
+                cfg, table1, tuned, contact=c, vision="oracle", loop=loop
+            )
+    return out
