@@ -2,8 +2,9 @@
 
     python experiments/analytic_pad.py --out experiments/results/analytic_pad
 
-Each variant sets the pad of `contact.mujoco_analytic` (the normal rows' depth scale
-`PAD_DEPTH_SCALE` and the friction rows' `FRICTION_SOLREF`) for two runs in the C reference
+Each variant changes the scene model's pad pairs, which `contact.mujoco_analytic` keeps as
+they are: the depth scale s (timeconst / sqrt(s), solimp width / s: the same force at 1 / s
+of the depth) and the friction rows' solref (solreffriction). Two runs in the C reference
 loop (Table I, oracle vision, every 1 kHz step):
 - the static compression: the robot pushes 15 N on a flat surface, no motion, 4 s; the
   surface height minus the ee's over the last 0.5 s (as tests/test_contact.py measures it);
@@ -17,7 +18,6 @@ Writes DIR/analytic_pad.{json,md}.
 """
 
 import argparse
-import contextlib
 import json
 import pathlib
 
@@ -29,7 +29,6 @@ import numpy as np
 from vaufic_jax.scenes import surfaces
 
 from vaufic_jax import controller, experiment, report
-from vaufic_jax.contact import mujoco_analytic
 from vaufic_jax.policy import WipingPolicy, paper_policy
 from vaufic_jax.reference.loop import reference_rollout
 
@@ -38,19 +37,16 @@ VARIANTS = ((1.0, SAME_AS_NORMAL), (3.0, SAME_AS_NORMAL), (3.0, (0.03, 1.0)),
             (3.0, (0.05, 1.0)), (3.0, (0.1, 1.0)))  # fmt: skip
 
 
-@contextlib.contextmanager
-def pad(depth_scale: float, friction_solref: tuple[float, float]):
-    """mujoco_analytic's pad set to a variant while the block runs."""
-    old = mujoco_analytic.PAD_DEPTH_SCALE, mujoco_analytic.FRICTION_SOLREF
-    mujoco_analytic.PAD_DEPTH_SCALE, mujoco_analytic.FRICTION_SOLREF = depth_scale, friction_solref
-    try:
-        yield
-    finally:
-        mujoco_analytic.PAD_DEPTH_SCALE, mujoco_analytic.FRICTION_SOLREF = old
-
-
-def _run(surface, start, policy, duration_s):
+def pad_model(surface, depth_scale: float, friction_solref: tuple[float, float]):
+    """The scene's C model for `surface` with the pad pairs of a variant."""
     cm = experiment.model_for(surface)
+    cm.pair_solref[:, 0] /= np.sqrt(depth_scale)
+    cm.pair_solimp[:, 2] /= depth_scale
+    cm.pair_solreffriction[:] = friction_solref
+    return cm
+
+
+def _run(cm, surface, start, policy, duration_s):
     q0 = np.asarray(experiment.make_scene(cm, surface, start).q0)
     return reference_rollout(
         controller.make_params(), surface, q0, policy, model=cm, duration_s=duration_s,
@@ -63,10 +59,11 @@ def measure(depth_scale: float, friction_solref: tuple[float, float]) -> dict:
         force_ee=jnp.array([0, 0, 15.0, 0, 0, 0]), radius_m=jnp.asarray(0.0),
         omega_rad_s=jnp.asarray(0.0), drift_m_s=jnp.asarray(0.0),
     )  # fmt: skip
-    with pad(depth_scale, friction_solref):
-        press = _run(surfaces.flat(0.02), experiment.StartPose(tilt_deg=0.0, clearance_m=0.005),
-                     still, 4.0)  # fmt: skip
-        wipe = _run(surfaces.paper_surface(), experiment.StartPose(), paper_policy(), 12.0)
+    flat, paper = surfaces.flat(0.02), surfaces.paper_surface()
+    press = _run(pad_model(flat, depth_scale, friction_solref), flat,
+                 experiment.StartPose(tilt_deg=0.0, clearance_m=0.005), still, 4.0)  # fmt: skip
+    wipe = _run(pad_model(paper, depth_scale, friction_solref), paper, experiment.StartPose(),
+                paper_policy(), 12.0)  # fmt: skip
     late = slice(-500, None)
     t, f = wipe["t_s"], wipe["f_true_ee"][:, 2]
     gap_m = press["surface_height_m"][late] - press["p_0_ee"][late, 2]
@@ -103,9 +100,7 @@ def main() -> None:
         rows.append(measure(scale, fr))
         print(markdown(rows[-1:]).splitlines()[-1], flush=True)
     a.out.mkdir(parents=True, exist_ok=True)
-    doc = {"machine": report.machine(), "rows": rows,
-           "model": {"depth_scale": mujoco_analytic.PAD_DEPTH_SCALE,
-                     "friction_solref": list(mujoco_analytic.FRICTION_SOLREF)}}  # fmt: skip
+    doc = {"machine": report.machine(), "rows": rows}
     (a.out / "analytic_pad.json").write_text(json.dumps(doc, indent=1))
     (a.out / "analytic_pad.md").write_text(
         "# The mujoco_analytic pad per variant (C reference loop, Table I, oracle vision)\n\n"

@@ -162,6 +162,8 @@ def _c_model(cm: mujoco.MjModel, contact: str, scene=None, qpos=None) -> mujoco.
         return smooth.prepare_c_model(cm)
     if contact != "mujoco_analytic":
         return cm
+    if scene is None or qpos is None:
+        raise ValueError("the mujoco_analytic C model needs the scene and the qpos to place at")
     c = mujoco_analytic.prepare_c_model(cm)
     d = mujoco.MjData(c)
     d.qpos[: len(qpos)] = qpos
@@ -174,7 +176,8 @@ def _batched(tree, n: int):
 
 
 def _loop_program(args):
-    """jit(vmap(rollout)) on the paper's experiment at batch args.batch, and its inputs."""
+    """jit(vmap(rollout)) on the paper's experiment at batch args.batch, its inputs, the C
+    model, the config and the scene."""
     cm, scene, params, policy, cfg = _setup(args.duration, args.vision, args.contact)
     m = rollout.put_model(cm)
     fn = jax.jit(
@@ -185,7 +188,7 @@ def _loop_program(args):
     )
     n = args.batch
     inputs = (params, _batched(scene, n), jax.random.split(jax.random.PRNGKey(0), n))
-    return fn, inputs, cm, cfg
+    return fn, inputs, cm, cfg, scene
 
 
 def _rate(res: dict, n: int, n_steps: int, run_s: float) -> dict:
@@ -200,7 +203,7 @@ def _rate(res: dict, n: int, n_steps: int, run_s: float) -> dict:
 # --------------------------------------------------------------------------------------------
 def worker_loop(args) -> dict:
     """The whole MJX loop, jit(vmap(rollout)), at one batch size."""
-    fn, inputs, _, cfg = _loop_program(args)
+    fn, inputs, _, cfg, _ = _loop_program(args)
     compiled, res = _compile(fn, inputs)
     with RssSampler() as rss:
         runs, outs = zip(*(_timed(compiled, inputs) for _ in range(1 + args.repeats)), strict=True)
@@ -219,9 +222,8 @@ def worker_profile(args, rounds: int = 2) -> dict:
     """mjx.step alone (vmapped scan, constant torque) against the whole loop, at one batch
     size, timed in alternation in one process (so both see the same machine load), from the
     contact state and from the free start state in args.state."""
-    loop_fn, loop_inputs, cm, cfg = _loop_program(args)
+    loop_fn, loop_inputs, cm, cfg, scene = _loop_program(args)
     states = json.loads(pathlib.Path(args.state).read_text())
-    scene = _setup(args.duration, args.vision, args.contact)[1]
     m = rollout.put_model(_c_model(cm, args.contact, scene, states["contact"]["qpos"]))
 
     def data(st):

@@ -311,7 +311,7 @@ CLOSEST_POINT_ITERATIONS = 3
 
 
 def closest_point_0(
-    s: Surface, p_0: jax.Array, n_iter: int = CLOSEST_POINT_ITERATIONS
+    s: Surface, p_0: jax.Array, n_iter: int | None = None
 ) -> tuple[jax.Array, jax.Array]:
     """(the surface point nearest base-frame p_0 (3,), the upward unit normal there (3,)).
 
@@ -322,8 +322,10 @@ def closest_point_0(
     (e ~ 8 mm) on the limits' 80 mm radius, so 3 iterations leave a lateral error of ~4 um and
     a distance error of ~1e-9 m. Where the curvature radius is below e (a step's tanh edge,
     w = 1-3 mm) the nearest point need not be unique and the iteration need not converge: it
-    returns a surface point near p, not the nearest (docs/contact.md).
+    returns a surface point near p, not the nearest (docs/contact.md). n_iter: None reads
+    CLOSEST_POINT_ITERATIONS at the call, as the C reference loop's numpy twin does.
     """
+    n_iter = CLOSEST_POINT_ITERATIONS if n_iter is None else n_iter
 
     def point_and_normal(xy):  # s(x) in the base frame, n(x)
         h, g = jax.value_and_grad(_height_xy, argnums=1)(s, xy)

@@ -64,7 +64,7 @@ def test_nearest_point_is_the_brute_force_minimum_on_smooth_kinds():
         for p in _points_above(s, rng, 2):
             foot, n = (np.asarray(a, float) for a in surfaces.closest_point_0(s, jnp.asarray(p)))
             X, Y = (a.ravel() for a in np.meshgrid(p[0] + g, p[1] + g))
-            Z = np.asarray(surfaces.height(s, jnp.asarray(X) - 0.55, jnp.asarray(Y)))
+            Z = np.asarray(surfaces.height_0(s, jnp.stack([jnp.asarray(X), jnp.asarray(Y)])))
             brute = np.sqrt((X - p[0]) ** 2 + (Y - p[1]) ** 2 + (Z - p[2]) ** 2).min()
             e = np.linalg.norm(p - foot)
             # float32: the distance rounds to ~1e-9 m, the heights to ~4e-9 m
@@ -80,7 +80,11 @@ def test_nearest_point_is_exact_on_a_plane():
     foot, n = surfaces.closest_point_0(s, p, n_iter=1)
     n_true = np.array([-0.3, 0.2, 1.0]) / np.sqrt(1.13)
     np.testing.assert_allclose(n, n_true, atol=1e-6)
+    assert float(foot[2]) == pytest.approx(float(surfaces.height_0(s, foot)), abs=1e-8)
     np.testing.assert_allclose(np.cross(np.asarray(p - foot), n_true), 0.0, atol=1e-7)
+    # the distance along the normal is the point's height above the plane times n_z
+    e = float((p - foot) @ n_true)
+    assert e == pytest.approx(float(p[2] - surfaces.height_0(s, p)) * n_true[2], abs=1e-7)
 
 
 def test_numpy_twin_runs_the_same_iteration_on_every_kind():
@@ -115,10 +119,8 @@ def test_prepare_points_the_pad_pairs_at_the_planes_and_leaves_the_scene():
     c = mujoco_analytic.prepare_c_model(cm)
     np.testing.assert_array_equal(c.pair_geom1, planes)
     np.testing.assert_array_equal(c.pair_geom2, ids.pad_geoms)
-    scale = mujoco_analytic.PAD_DEPTH_SCALE
-    np.testing.assert_allclose(c.pair_solref[:, 0], cm.pair_solref[:, 0] / np.sqrt(scale))
-    np.testing.assert_allclose(c.pair_solimp[:, 2], cm.pair_solimp[:, 2] / scale)
-    np.testing.assert_array_equal(c.pair_solimp[:, [0, 1, 3, 4]], cm.pair_solimp[:, [0, 1, 3, 4]])
+    for k in ("pair_solref", "pair_solimp", "pair_solreffriction", "pair_friction"):
+        np.testing.assert_array_equal(getattr(c, k), getattr(cm, k))  # the pad as it is
     assert c.opt.cone == mujoco.mjtCone.mjCONE_ELLIPTIC
     assert (c.geom_sameframe[list(planes)] == mujoco.mjtSameFrame.mjSAMEFRAME_NONE).all()
     # The scene itself is untouched, and the planes collide with nothing in it.
@@ -128,8 +130,6 @@ def test_prepare_points_the_pad_pairs_at_the_planes_and_leaves_the_scene():
     assert (cm.geom_conaffinity[list(planes)] == 0).all()
     m = mujoco_analytic.prepare(mjx.put_model(cm))
     np.testing.assert_array_equal(m.pair_geom1, planes)
-    np.testing.assert_allclose(m.pair_solref, c.pair_solref, rtol=1e-6)
-    np.testing.assert_allclose(m.pair_solimp, c.pair_solimp, rtol=1e-6)
     assert m.opt.cone == mjx.ConeType.ELLIPTIC
     # One contact slot per sphere (MJX's height-field collider keeps 4 per pair).
     assert mjx.make_data(m)._impl.contact.dist.shape == (len(ids.pad_geoms),)
@@ -184,12 +184,11 @@ def test_start_contact_check_measures_the_sphere_distance():
     m = mjx.put_model(cm)
     q0 = experiment.make_scene(cm, below, experiment.StartPose(clearance_m=0.004)).q0
     check = environments.START_CONTACT["mujoco_analytic"]
+    m_c = contact_model("mujoco_analytic").prepare(m)
     for s, touching in ((below, False), (_raised(below, 0.006), True)):
         hit, gap = check(m, s, q0, None)
         assert bool(hit) is touching
-        d = mujoco.MjData(cm)
-        d.qpos[:7] = q0
-        mujoco.mj_kinematics(cm, d)
-        centres = d.geom_xpos[list(robot.robot_ids(cm).pad_geoms)]
-        foot, n = numpy_contact.closest_point_0(numpy_controller.as_float64_dict(s), centres, 3)
-        assert float(gap) == pytest.approx(((centres - foot) * n).sum(1).min() - R_M, abs=1e-6)
+        d = mjx.make_data(m_c)
+        d = mujoco_analytic.fwd_position(m_c, d.replace(qpos=d.qpos.at[:7].set(q0)), s)
+        collided = float(np.min(d._impl.contact.dist))  # what the loop's solver sees
+        assert float(gap) == pytest.approx(collided, abs=1e-6)

@@ -85,7 +85,7 @@ SMOOTH_ENERGY_ATOL_J = 5e-3
 # the contact force is the constraint solver's (4 Newton iterations, float32 against float64),
 # not a closed form. Measured over 2 s / 10 s: 9 / 21 um, the true force per sample in steady
 # contact 0.16 / 0.06 N (1.8e-3 / 8e-4 of the peak), torque 1.1e-4 / 6e-4 of its peak,
-# rho_align 1e-7 / 1e-4, tanks 0.1 / 0.3 mJ. Bounds ~5x that.
+# rho_align 1e-7 / 1e-4, tanks 0.1 / 0.3 mJ. Bounds 3-10x that.
 ANALYTIC_POS_ATOL_M = 1e-4
 ANALYTIC_FORCE_ATOL_N = 0.5  # per sample, after the impact
 ANALYTIC_FORCE_RTOL = 1e-2  # per sample over the whole run, relative to the peak force
@@ -250,7 +250,6 @@ def test_smooth_contact_loops_agree_with_velocity_error_damping():
     assert np.all(motion(mj) < 0.9 * motion(paper)), (motion(mj), motion(paper))
 
 
-@pytest.mark.slow
 def _assert_analytic_loops_agree(mj, ref):
     assert not ref["failed"] and not mj["failed"]
     assert mj["in_contact"].mean() > 0.8
@@ -282,6 +281,7 @@ def test_mujoco_analytic_loops_agree_while_wiping_without_chatter():
         assert tr["f_true_ee"][w, 2].std() < ANALYTIC_WIPING_FORCE_STD_N
 
 
+@pytest.mark.slow
 def test_long_horizon_summary_metrics():
     """10 s: the robot presses, rho_align rises to 1 (~8 s) and the wiping motion starts."""
     mj, ref = _run_both(10.0, 10)

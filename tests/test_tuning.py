@@ -990,12 +990,12 @@ def _add_transfer(args):
     )
 
 
-def _tiny_run(path: pathlib.Path) -> pathlib.Path:
+def _tiny_run(path: pathlib.Path, C_m: float = 1.2) -> pathlib.Path:
     """An optimize_gains.py folder whose summary has what add_transfer.py reads: one held-out
     curvature of 0.3 s, tuned gains, and a transfer to keep."""
     cfg = tuning.TunerConfig(n_heldout=1, eval_duration_s=0.3, vision="oracle")
     path.mkdir()
-    summary = {"config": cfg.to_json(), "tuned": {"C_m": 1.2}, "transfer": {"kept": {}}}
+    summary = {"config": cfg.to_json(), "tuned": {"C_m": C_m}, "transfer": {"kept": {}}}
     (path / "summary.json").write_text(json.dumps(summary))
     return path
 
@@ -1007,6 +1007,7 @@ def test_add_transfer_refuses_bad_runs_and_contacts_before_evaluating(tmp_path):
         ([str(run)], "give --contact"),
         (["--contact", "rigid", str(run)], "rigid"),
         (["--contact", "smooth", str(run), str(tmp_path / "none")], "none/summary.json"),
+        (["--contact", "smooth", str(run), str(_tiny_run(tmp_path / "bad", C_m=-1.0))], "bad"),
     ):
         out = _add_transfer(args)
         assert out.returncode == 2 and msg in out.stderr, out.stderr

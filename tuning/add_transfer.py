@@ -41,23 +41,20 @@ def main() -> None:
     bad = sorted(set(contacts + reference) - set(CONTACT_MODELS))
     if bad or not (contacts or reference):
         ap.error(f"give --contact and/or --reference from {sorted(CONTACT_MODELS)} (got {bad})")
-    summaries = {}
+    runs = {}
     for run in a.runs:  # every run is read and checked before any is evaluated
         path = run / "summary.json"
         try:
-            summaries[run] = s = json.loads(path.read_text())
+            s = json.loads(path.read_text())
             cfg = tuning.TunerConfig.from_json(s["config"])
-        except (OSError, KeyError, ValueError, tuning.TuningError) as e:
+            runs[run] = s, cfg, tuning.load_params(path)
+        except (OSError, KeyError, TypeError, ValueError, tuning.TuningError) as e:
             ap.error(f"{path}: {e}")
         if not cfg.n_heldout:
             ap.error(f"{path}: the run has no held-out evaluation (n_heldout = 0)")
     stamp = report.machine()  # where and when
-    for run, s in summaries.items():
-        cfg = tuning.TunerConfig.from_json(s["config"])
-        added = tuning.transfers(
-            cfg, controller.make_params(), tuning.load_params(run / "summary.json"),
-            contacts, reference,
-        )  # fmt: skip
+    for run, (s, cfg, tuned) in runs.items():
+        added = tuning.transfers(cfg, controller.make_params(), tuned, contacts, reference)
         for name, entry in added.items():
             s.setdefault("transfer", {})[name] = {**entry, "machine": stamp}
             for k, g in entry["goals"].items():

@@ -230,8 +230,9 @@ def setup(
 ) -> EnvBatch:
     """Environments from given surfaces (n,), start poses (dict of (n,) arrays named as in
     EnvBatch) and rollout keys (n, 2): IK and the start-contact check of the contact model
-    `contact` ("mujoco": the pad spheres against the height field, MJX's collider; "smooth":
-    the smooth model's pad face against the analytic surface), batched (jittable)."""
+    `contact` ("mujoco": the pad spheres against the height field, MJX's collider;
+    "mujoco_analytic": the pad spheres' distance to the analytic surface; "smooth": the smooth
+    model's pad face against the analytic surface), batched (jittable)."""
     n = index.shape[0]
     p, R = start_targets(
         surface, starts["start_x_m"], starts["start_y_m"], starts["start_clearance_m"],

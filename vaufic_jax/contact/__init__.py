@@ -9,7 +9,8 @@
                                surface, applied as an external force (`smooth`)
     contact_model(name) -> ContactModel     (raises ContactConfigError)
 
-`rollout._env_step` calls `model.fwd_position(...)` and `model.step(...)` once per step: it applies the contact, advances
+Every step of the loop (`rollout._env_step`) calls the model twice: `fwd_position(...)` is
+its position stage (`init_carry` calls it too), and `step(...)` applies the contact, advances
 MJX and returns the true contact wrench (`types.ContactModel`). Choosing between them:
 docs/contact.md.
 """

@@ -11,9 +11,9 @@ chatter"):
   sphere's one contact with the true surface: distance |c - s| - r, normal the surface
   normal there, continuous as the pad slides. No triangle edges, no duplicate contacts.
 - Friction cone: elliptic (the pyramidal cone alone still chatters on a plane).
-- Pad: the scene's solref / solimp as they are, now on one contact per sphere; that makes
-  it softer at rest than the height field's pad (`PAD_DEPTH_SCALE` says by how much and why
-  it is not rescaled).
+- Pad: the pairs' solref / solimp as they are, now on one contact per sphere; that makes it
+  softer at rest than the height field's pad (the comment below says by how much, and why it
+  is not rescaled).
 
     prepare(m)          the pad pairs point at the planes; elliptic cone
     prepare_c_model(m)  the same for a C model (a copy; the reference loop)
@@ -44,17 +44,15 @@ from vaufic_jax.robot import robot_ids
 from vaufic_jax.scenes import surfaces
 
 PLANE_NAME = "pad_{}_plane"  # the scene's inert planes, one per pad sphere (wiping_scene.xml)
-# The pad: the scene's pairs as they are (solref 0.03 1, solimp 0.3 0.9 0.004 0.5 2; the
-# friction rows as the normal row, solreffriction 0 0), with one contact per sphere. That
-# pad is 3x softer at rest than the height field's, whose spheres each get 2-7 coincident
-# prism contacts: 1.88 against 0.63 mm at 15 N (the smooth model is calibrated to the
-# 0.63). Matching it by scaling the depth (PAD_DEPTH_SCALE = 3: timeconst / sqrt(3), solimp
-# width / 3, the same force at a third of the depth) was measured and not taken: the
-# impact peak doubles (179-181 against 91 N, paper's experiment) and the sliding pad chatters
-# again unless the friction rows are made softer than the normal row
-# (FRICTION_SOLREF, `experiments/analytic_pad.py`, docs/contact.md).
-PAD_DEPTH_SCALE = 1.0
-FRICTION_SOLREF = (0.0, 0.0)  # (timeconst, damping ratio); 0 0: as the normal row's
+# The pad is the model's pairs as they are (the scene's: solref 0.03 1, solimp 0.3 0.9 0.004
+# 0.5 2, the friction rows as the normal row), now on one contact per sphere. That makes it
+# 3x softer at rest than on the height field, whose spheres each get 2-7 coincident prism
+# contacts: 1.88 against 0.63 mm at 15 N (the smooth model is calibrated to the 0.63).
+# Matching that by scaling the pad's depth (timeconst / sqrt(3), solimp width / 3: the same
+# force at a third of the depth) was measured and not taken: the impact peak doubles
+# (179-181 against 91 N, paper's experiment) and the sliding pad chatters again unless the
+# friction rows get a softer solref than the normal row (`experiments/analytic_pad.py`,
+# docs/contact.md).
 
 
 def plane_geoms(m: mujoco.MjModel | mjx.Model) -> tuple[int, ...]:
@@ -91,26 +89,17 @@ def _sameframe(m: mujoco.MjModel | mjx.Model) -> np.ndarray:
     return same
 
 
-def _pairs(m: mujoco.MjModel | mjx.Model) -> dict[str, np.ndarray]:
-    """pair_geom1, pair_solref, pair_solimp and pair_solreffriction with the pad pairs pointed
-    at the planes, their depth scale divided by PAD_DEPTH_SCALE (timeconst / sqrt(s), solimp
-    width / s) and their friction rows at FRICTION_SOLREF."""
-    rows, s = _pad_pairs(m), PAD_DEPTH_SCALE
-    p = {k: np.array(getattr(m, k)) for k in ("pair_geom1", "pair_solref", "pair_solimp",
-                                               "pair_solreffriction")}  # fmt: skip
-    p["pair_geom1"][rows] = plane_geoms(m)
-    p["pair_solref"][rows, 0] /= np.sqrt(s)
-    p["pair_solimp"][rows, 2] /= s
-    p["pair_solreffriction"][rows] = FRICTION_SOLREF
-    return p
+def _pair_geom1(m: mujoco.MjModel | mjx.Model) -> np.ndarray:
+    """pair_geom1 with each pad pair's surface geom replaced by its sphere's plane."""
+    g1 = np.array(m.pair_geom1)
+    g1[_pad_pairs(m)] = plane_geoms(m)
+    return g1
 
 
 def prepare(m: mjx.Model) -> mjx.Model:
-    """The MJX model whose pad pairs collide with the planes (the pad scaled), elliptic cone."""
-    p = _pairs(m)
+    """The MJX model whose pad pairs collide with the planes, under the elliptic cone."""
     return m.replace(
-        pair_geom1=p.pop("pair_geom1"),
-        **{k: jnp.asarray(v, getattr(m, k).dtype) for k, v in p.items()},
+        pair_geom1=_pair_geom1(m).astype(np.asarray(m.pair_geom1).dtype),
         geom_sameframe=_sameframe(m),
         opt=m.opt.replace(cone=mjx.ConeType.ELLIPTIC),
     )
@@ -119,8 +108,7 @@ def prepare(m: mjx.Model) -> mjx.Model:
 def prepare_c_model(cm: mujoco.MjModel) -> mujoco.MjModel:
     """`prepare` for a C model: a copy."""
     cm = copy.deepcopy(cm)
-    for name, value in _pairs(cm).items():
-        getattr(cm, name)[:] = value
+    cm.pair_geom1[:] = _pair_geom1(cm)
     cm.geom_sameframe[:] = _sameframe(cm)
     cm.opt.cone = mujoco.mjtCone.mjCONE_ELLIPTIC
     return cm

@@ -19,7 +19,8 @@ class ContactConfigError(Error, ValueError):
 class ContactModel:
     """A pad-surface contact model.
 
-    prepare(m) -> m: the MJX model this contact runs on (MuJoCo contact on or off).
+    prepare(m) -> m: the MJX model this contact runs on (MuJoCo's contact off, or which
+      pairs it collides and under which cone).
     fwd_position(m, d, surface) -> d: mjx.fwd_position as this contact needs it (the loop's
       position stage: kinematics, inertia, collision, constraint rows).
     step(m, d, surface, kin, params) -> (d_next, f_true_0): one physics step from `d` (after

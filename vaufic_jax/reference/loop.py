@@ -107,9 +107,10 @@ def _contact_wrench_0(m: mujoco.MjModel, d: mujoco.MjData, pads: np.ndarray, ee:
 
 
 def plane_placer(m: mujoco.MjModel, S: dict[str, float]):
-    """d -> None: the "mujoco_analytic" contact's planes moved, on `m`, to the surface's tangent
-    planes at the pad spheres' nearest points at d.qpos (contact.mujoco_analytic.fwd_position,
-    with the numpy nearest point)."""
+    """d -> None: the "mujoco_analytic" contact's planes moved, in place on `m` (pass a copy,
+    as `mujoco_analytic.prepare_c_model` makes), to the surface's tangent planes at the pad
+    spheres' nearest points at d.qpos (contact.mujoco_analytic.fwd_position, with the numpy
+    nearest point)."""
     planes = list(mujoco_analytic.plane_geoms(m))
     pads = list(robot.robot_ids(m).pad_geoms)
 
