@@ -145,7 +145,7 @@ def test_fwd_position_places_each_plane_under_its_sphere():
     s = _raised(below, 0.006)  # the pad 2 mm into it
     m = contact_model("mujoco_analytic").prepare(mjx.put_model(cm))
     d = mjx.make_data(m)
-    d = mujoco_analytic.fwd_position(m, d.replace(qpos=d.qpos.at[:7].set(q0)), s)
+    d = jax.jit(mujoco_analytic.fwd_position)(m, d.replace(qpos=d.qpos.at[:7].set(q0)), s)
     c = d._impl.contact
     pads = d.geom_xpos[np.asarray(robot.robot_ids(m).pad_geoms)]
     for i, p in enumerate(np.asarray(pads)):
@@ -189,6 +189,6 @@ def test_start_contact_check_measures_the_sphere_distance():
         hit, gap = check(m, s, q0, None)
         assert bool(hit) is touching
         d = mjx.make_data(m_c)
-        d = mujoco_analytic.fwd_position(m_c, d.replace(qpos=d.qpos.at[:7].set(q0)), s)
+        d = jax.jit(mujoco_analytic.fwd_position)(m_c, d.replace(qpos=d.qpos.at[:7].set(q0)), s)
         collided = float(np.min(d._impl.contact.dist))  # what the loop's solver sees
         assert float(gap) == pytest.approx(collided, abs=1e-6)

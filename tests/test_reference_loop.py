@@ -23,6 +23,8 @@ import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
 
 # isort: split
 
+from typing import NamedTuple
+
 import jax
 import numpy as np
 import pytest
@@ -209,30 +211,47 @@ def test_steady_contact_and_summary_metrics(short):
     np.testing.assert_allclose(f_obs, f_true, atol=OBSERVER_SAMPLE_ATOL_N)
 
 
-def _assert_smooth_loops_agree(mj, ref):
+class _Agreement(NamedTuple):
+    """How closely the two loops agree under a contact without a discrete contact set."""
+
+    pos_m: float
+    force_rtol: float  # per sample over the whole run, relative to the peak force
+    force_atol_n: float  # per sample, after the impact (t >= STEADY_FROM_S)
+    tau_rtol: float
+    rho_atol: float
+    energy_atol_j: float
+
+
+SMOOTH = _Agreement(SMOOTH_POS_ATOL_M, SMOOTH_FORCE_RTOL, SMOOTH_FORCE_ATOL_N, SMOOTH_TAU_RTOL,
+                    SMOOTH_RHO_ATOL, SMOOTH_ENERGY_ATOL_J)  # fmt: skip
+ANALYTIC = _Agreement(ANALYTIC_POS_ATOL_M, ANALYTIC_FORCE_RTOL, ANALYTIC_FORCE_ATOL_N,
+                      ANALYTIC_TAU_RTOL, ANALYTIC_RHO_ATOL, ANALYTIC_ENERGY_ATOL_J)  # fmt: skip
+
+
+def _assert_loops_agree(mj, ref, tol: _Agreement):
     assert not ref["failed"] and not mj["failed"]
     assert mj["in_contact"].mean() > 0.8  # it pressed on the surface most of the run
-    np.testing.assert_allclose(ref["p_0_ee"], mj["p_0_ee"], atol=SMOOTH_POS_ATOL_M)
+    np.testing.assert_allclose(ref["p_0_ee"], mj["p_0_ee"], atol=tol.pos_m)
     w = mj["t_s"] >= STEADY_FROM_S
     for k in ("f_true_ee", "f_ext_ee"):
-        assert _max_rel(ref[k][:, :3], mj[k][:, :3]) < SMOOTH_FORCE_RTOL, k
-        np.testing.assert_allclose(ref[k][w, :3], mj[k][w, :3], atol=SMOOTH_FORCE_ATOL_N)
-    assert _max_rel(ref["tau_nm"], mj["tau_nm"]) < SMOOTH_TAU_RTOL
-    np.testing.assert_allclose(ref["rho_align"], mj["rho_align"], atol=SMOOTH_RHO_ATOL)
+        assert _max_rel(ref[k][:, :3], mj[k][:, :3]) < tol.force_rtol, k
+        np.testing.assert_allclose(ref[k][w, :3], mj[k][w, :3], atol=tol.force_atol_n)
+    assert _max_rel(ref["tau_nm"], mj["tau_nm"]) < tol.tau_rtol
+    np.testing.assert_allclose(ref["rho_align"], mj["rho_align"], atol=tol.rho_atol)
     for k in ("S_ti_j", "S_tf_j"):
-        np.testing.assert_allclose(ref[k], mj[k], atol=SMOOTH_ENERGY_ATOL_J)
+        np.testing.assert_allclose(ref[k], mj[k], atol=tol.energy_atol_j)
 
 
 def test_smooth_contact_loops_agree_through_impact():
     """contact="smooth", 2 s from free flight through the impact into steady pressing."""
-    _assert_smooth_loops_agree(*_run_both(2.0, 1, contact="smooth"))
+    _assert_loops_agree(*_run_both(2.0, 1, contact="smooth"), SMOOTH)
 
 
 @pytest.mark.slow
 def test_smooth_contact_loops_agree_while_wiping():
     """contact="smooth", 10 s: rho_align reaches 1 and the wiping motion starts."""
     mj, ref = _run_both(10.0, 10, contact="smooth")
-    _assert_smooth_loops_agree(mj, ref)
+    _assert_loops_agree(mj, ref, SMOOTH)
     assert mj["rho_align"].max() == 1.0
     assert max(_metrics(mj)["motion_mae_mm"][:2]) > 5.0  # the tool did move along the path
 
@@ -244,29 +263,15 @@ def test_smooth_contact_loops_agree_with_velocity_error_damping():
     the tool follow the circle closer than the paper's -D xdot does."""
     opts = ControllerOptions(damp_velocity_error=True)
     mj, ref = _run_both(10.0, 10, contact="smooth", options=opts)
-    _assert_smooth_loops_agree(mj, ref)
+    _assert_loops_agree(mj, ref, SMOOTH)
     paper, _ = _run_both(10.0, 10, contact="smooth")
     motion = lambda d: np.asarray(_metrics(d)["motion_mae_mm"][:2])  # noqa: E731
     assert np.all(motion(mj) < 0.9 * motion(paper)), (motion(mj), motion(paper))
 
 
-def _assert_analytic_loops_agree(mj, ref):
-    assert not ref["failed"] and not mj["failed"]
-    assert mj["in_contact"].mean() > 0.8
-    np.testing.assert_allclose(ref["p_0_ee"], mj["p_0_ee"], atol=ANALYTIC_POS_ATOL_M)
-    w = mj["t_s"] >= STEADY_FROM_S
-    for k in ("f_true_ee", "f_ext_ee"):
-        assert _max_rel(ref[k][:, :3], mj[k][:, :3]) < ANALYTIC_FORCE_RTOL, k
-        np.testing.assert_allclose(ref[k][w, :3], mj[k][w, :3], atol=ANALYTIC_FORCE_ATOL_N)
-    assert _max_rel(ref["tau_nm"], mj["tau_nm"]) < ANALYTIC_TAU_RTOL
-    np.testing.assert_allclose(ref["rho_align"], mj["rho_align"], atol=ANALYTIC_RHO_ATOL)
-    for k in ("S_ti_j", "S_tf_j"):
-        np.testing.assert_allclose(ref[k], mj[k], atol=ANALYTIC_ENERGY_ATOL_J)
-
-
 def test_mujoco_analytic_loops_agree_through_impact():
     """contact="mujoco_analytic", 2 s from free flight through the impact."""
-    _assert_analytic_loops_agree(*_run_both(2.0, 1, contact="mujoco_analytic"))
+    _assert_loops_agree(*_run_both(2.0, 1, contact="mujoco_analytic"), ANALYTIC)
 
 
 @pytest.mark.slow
@@ -274,7 +279,7 @@ def test_mujoco_analytic_loops_agree_while_wiping_without_chatter():
     """contact="mujoco_analytic", 10 s into the wiping: the loops agree, and in both the pad
     stays on the surface with a steady true force (no chatter)."""
     mj, ref = _run_both(10.0, 10, contact="mujoco_analytic")
-    _assert_analytic_loops_agree(mj, ref)
+    _assert_loops_agree(mj, ref, ANALYTIC)
     w = mj["t_s"] >= 3.0
     for tr in (mj, ref):
         assert tr["in_contact"][w].all()
