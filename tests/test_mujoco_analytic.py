@@ -61,30 +61,39 @@ def test_nearest_point_is_the_brute_force_minimum_on_smooth_kinds():
     g = np.linspace(-BRUTE_HALF_M, BRUTE_HALF_M, BRUTE_N)
     smooth = tuple(k for k in sampler.KINDS if k != "step")
     for s in _one_surface_per_kind(0, smooth):
-        for p in _points_above(s, rng, 2):
-            foot, n = (np.asarray(a, float) for a in surfaces.closest_point_0(s, jnp.asarray(p)))
-            X, Y = (a.ravel() for a in np.meshgrid(p[0] + g, p[1] + g))
-            Z = np.asarray(surfaces.height_0(s, jnp.stack([jnp.asarray(X), jnp.asarray(Y)])))
-            brute = np.sqrt((X - p[0]) ** 2 + (Y - p[1]) ** 2 + (Z - p[2]) ** 2).min()
-            e = np.linalg.norm(p - foot)
-            # float32: the distance rounds to ~1e-9 m, the heights to ~4e-9 m
-            assert brute - BRUTE_DIST_ATOL_M <= e <= brute + 1e-8
-            np.testing.assert_allclose((p - foot) / e, n, atol=1e-5)
-            assert foot[2] == pytest.approx(float(surfaces.height_0(s, foot)), abs=1e-8)
-            np.testing.assert_allclose(n, surfaces.normal_0(s, foot), atol=1e-6)
+        points = _points_above(s, rng, 2)
+        # float64: float32 would round the base-frame x (~0.55 m) by ~3e-8 m, the size of
+        # the margins below; the iteration's own error is ~1e-9 m in distance.
+        with jax.enable_x64(True):
+            s64 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), s)
+            for p in points:
+                foot, n = (np.asarray(a) for a in surfaces.closest_point_0(s64, jnp.asarray(p)))
+                X, Y = (a.ravel() for a in np.meshgrid(p[0] + g, p[1] + g))
+                Z = np.asarray(surfaces.height_0(s64, jnp.stack([jnp.asarray(X), jnp.asarray(Y)])))
+                brute = np.sqrt((X - p[0]) ** 2 + (Y - p[1]) ** 2 + (Z - p[2]) ** 2).min()
+                e = np.linalg.norm(p - foot)
+                assert brute - BRUTE_DIST_ATOL_M <= e <= brute + 1e-8
+                np.testing.assert_allclose((p - foot) / e, n, atol=1e-5)
+                assert foot[2] == pytest.approx(float(surfaces.height_0(s64, foot)), abs=1e-8)
+                np.testing.assert_allclose(n, surfaces.normal_0(s64, foot), atol=1e-6)
 
 
 def test_nearest_point_is_exact_on_a_plane():
+    """One iteration lands on the plane's foot point (float64: the base-frame x ~0.57 m would
+    round by ~6e-8 m in float32, the size of the bounds)."""
     s = surfaces.tilted_plane(0.3, -0.2, check=False)  # steeper than the sampler draws
-    p = jnp.array([0.57, 0.03, 0.08])
-    foot, n = surfaces.closest_point_0(s, p, n_iter=1)
+    with jax.enable_x64(True):
+        s = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), s)
+        p = jnp.array([0.57, 0.03, 0.08], jnp.float64)
+        foot, n = surfaces.closest_point_0(s, p, n_iter=1)
+        h_foot, h_p = float(surfaces.height_0(s, foot)), float(surfaces.height_0(s, p))
     n_true = np.array([-0.3, 0.2, 1.0]) / np.sqrt(1.13)
     np.testing.assert_allclose(n, n_true, atol=1e-6)
-    assert float(foot[2]) == pytest.approx(float(surfaces.height_0(s, foot)), abs=1e-8)
+    assert float(foot[2]) == pytest.approx(h_foot, abs=1e-8)
     np.testing.assert_allclose(np.cross(np.asarray(p - foot), n_true), 0.0, atol=1e-7)
     # the distance along the normal is the point's height above the plane times n_z
-    e = float((p - foot) @ n_true)
-    assert e == pytest.approx(float(p[2] - surfaces.height_0(s, p)) * n_true[2], abs=1e-7)
+    e = float(np.asarray(p - foot) @ n_true)
+    assert e == pytest.approx((float(p[2]) - h_p) * n_true[2], abs=1e-7)
 
 
 def test_numpy_twin_runs_the_same_iteration_on_every_kind():
