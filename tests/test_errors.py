@@ -32,7 +32,8 @@ def _domain_errors() -> dict[str, type]:
     for name in _modules():
         module = importlib.import_module(name)
         for _, obj in inspect.getmembers(module, inspect.isclass):
-            if issubclass(obj, BaseException) and obj.__module__ == name:
+            is_error = issubclass(obj, BaseException) and not issubclass(obj, Warning)
+            if is_error and obj.__module__ == name:  # (warning categories are not errors)
                 found[f"{name}.{obj.__qualname__}"] = obj
     return found
 
@@ -58,3 +59,19 @@ def test_catch_them_at_once():
     with pytest.raises(ValueError):  # the builtin base still catches it
         controller.make_params(C_m=-1.0)
     assert vaufic_jax.Error is vaufic_jax.errors.Error
+
+
+def test_params_given_as_a_dict_say_what_to_pass():
+    """Library functions that take ControllerParams name the function and the remedy."""
+    from vaufic_jax import batch, experiment, rollout, tuning
+
+    values = {"C_m": 1.2}
+    fix = r"got dict: build them with controller\.make_params\(\*\*values\)"
+    with pytest.raises(controller.InvalidParameterError, match=r"rollout\.rollout.*" + fix):
+        rollout.rollout(values, None, None, None, model=None)
+    with pytest.raises(controller.InvalidParameterError, match=r"experiment\.run\(.*" + fix):
+        experiment.run(experiment.family_surfaces()["paper"], params=values)
+    with pytest.raises(controller.InvalidParameterError, match=r"candidates\['tuned'\]"):
+        tuning.heldout(tuning.TunerConfig(), {"tuned": values})
+    with pytest.raises(batch.BatchConfigError, match="params must be ControllerParams"):
+        batch.BatchConfig(params=values).validate()

@@ -123,6 +123,7 @@ def run(
     from vaufic_jax.policy import paper_policy
 
     params = controller.make_params() if params is None else params
+    controller.require_params(params, "experiment.run(params=...)")
     policy = paper_policy() if policy is None else policy
     options = ControllerOptions() if options is None else options
     cm = model_for(surface)
@@ -163,6 +164,7 @@ def run_batch(
     from vaufic_jax.policy import paper_policy
 
     params = controller.make_params() if params is None else params
+    controller.require_params(params, "experiment.run_batch(params=...)")
     policy = paper_policy() if policy is None else policy
     options = ControllerOptions() if options is None else options
     scenes = [make_scene(model_for(s), s, start) for s in surface_list]

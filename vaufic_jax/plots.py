@@ -21,9 +21,15 @@ from vaufic_jax.scenes import grid, surfaces
 
 
 def save_figure(fig, path: pathlib.Path, dpi: int = 120) -> None:
-    """Write `fig` to `path` and close it (the figures of every module and script)."""
-    fig.savefig(path, dpi=dpi)
-    plt.close(fig)
+    """Write `fig` to `path` atomically (a temporary name, then rename) and close it (the
+    figures of every module and script)."""
+    from vaufic_jax.outputs import atomic_target
+
+    try:
+        with atomic_target(path) as tmp:
+            fig.savefig(tmp, dpi=dpi)
+    finally:
+        plt.close(fig)
 
 
 def _np(traj) -> dict[str, np.ndarray]:

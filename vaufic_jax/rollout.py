@@ -35,7 +35,7 @@ from mujoco import mjx
 from vaufic_jax import passivity, robot, sensing
 from vaufic_jax._pytree import pytree_dataclass, static_field
 from vaufic_jax.contact import ContactConfigError, SmoothContactParams, contact_model
-from vaufic_jax.controller import ControllerOptions, ControllerParams, Sensed
+from vaufic_jax.controller import ControllerOptions, ControllerParams, Sensed, require_params
 from vaufic_jax.controller import init as controller_init
 from vaufic_jax.controller import step as controller_step
 from vaufic_jax.errors import Error
@@ -43,6 +43,8 @@ from vaufic_jax.policy import WipingPolicy
 from vaufic_jax.scenes import surfaces
 from vaufic_jax.vision.modes import vision_mode
 from vaufic_jax.vision.types import VisionConfigError
+
+MAX_STEPS = 2**31 - 1  # the loop's step counters (`_Carry.k`, `fail_step`) are int32
 
 
 class LoopConfigError(Error, ValueError):
@@ -101,6 +103,11 @@ class LoopConfig:
             raise LoopConfigError(str(e)) from e
         if not (self.dt_s > 0 and self.duration_s > 0):
             raise LoopConfigError("dt_s and duration_s must be > 0")
+        if not self.duration_s / self.dt_s < MAX_STEPS:  # the step counters are int32
+            raise LoopConfigError(
+                f"duration_s={self.duration_s:g} is {self.duration_s / self.dt_s:.3g} steps of "
+                f"{self.dt_s:g} s; the loop counts steps in int32 (at most {MAX_STEPS - 1:,})"
+            )
         if self.record_every < 1 or self.n_steps % self.record_every:
             raise LoopConfigError(
                 f"record_every={self.record_every} must divide the {self.n_steps} steps"
@@ -350,6 +357,7 @@ def rollout(
     key: PRNG key of this environment's torque-sensor and depth noise.
     """
     config.validate()
+    require_params(params, "rollout.rollout(params, ...)")
     if vision_mode(config.vision).host:
         raise LoopConfigError(
             f"vision={config.vision!r} needs a host loop: use rollout_host.rollout_host_vision"

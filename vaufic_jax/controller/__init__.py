@@ -10,6 +10,8 @@ from vaufic_jax.controller.params import (
     ControllerParams,
     InvalidParameterError,
     make_params,
+    params_to_json,
+    require_params,
 )
 from vaufic_jax.controller.switches import EXACT, Smoothing
 from vaufic_jax.controller.vaufic import ControlInfo, ControllerState, Sensed, init, step
@@ -26,5 +28,7 @@ __all__ = [
     "Smoothing",
     "init",
     "make_params",
+    "params_to_json",
+    "require_params",
     "step",
 ]

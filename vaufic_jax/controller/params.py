@@ -116,6 +116,26 @@ def make_params(**overrides: Any) -> ControllerParams:
     return ControllerParams(**{k: jnp.asarray(v) for k, v in arrays.items()})
 
 
+def require_params(params: Any, where: str) -> ControllerParams:
+    """`params` if it is ControllerParams; else InvalidParameterError saying what to pass
+    (a dict of values is turned into parameters by `make_params(**values)`)."""
+    if isinstance(params, ControllerParams):
+        return params
+    hint = (
+        ": build them with controller.make_params(**values)"
+        if isinstance(params, dict)
+        else " (controller.make_params())"
+    )
+    raise InvalidParameterError(
+        f"{where} takes ControllerParams, got {type(params).__name__}{hint}"
+    )
+
+
+def params_to_json(params: ControllerParams) -> dict[str, Any]:
+    """Every parameter's value as JSON numbers and lists (the gains a result was made with)."""
+    return {name: np.asarray(getattr(params, name)).tolist() for name in TABLE_I}
+
+
 def _validate(p: dict[str, np.ndarray]) -> None:
     def need(ok: bool, msg: str) -> None:
         if not ok:

@@ -18,7 +18,7 @@ from typing import Any
 import jax
 import numpy as np
 
-from vaufic_jax import metrics, robot, rollout
+from vaufic_jax import controller, metrics, robot, rollout
 from vaufic_jax.controller import ControllerParams
 from vaufic_jax.policy import paper_policy
 from vaufic_jax.reference.loop import reference_rollout_like
@@ -149,6 +149,8 @@ def heldout(
     curvature."""
     if loop not in ("mjx", "reference"):
         raise TuningError(f"loop must be mjx or reference, got {loop!r}")
+    for name, params in candidates.items():
+        controller.require_params(params, f"heldout(candidates[{name!r}])")
     scenes, keys, kinds = scenes_from_seed(cfg.heldout_seed, cfg.n_heldout, stratify=cfg.stratify)
     config = eval_config(
         cfg.eval_duration_s, vision or cfg.vision, contact or cfg.eval_contact,
