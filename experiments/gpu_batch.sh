@@ -94,10 +94,8 @@ case "$cmd" in
     # generation is there), and once all steps are done it evaluates and writes summary.json.
     shift 3
     mkdir -p "$(dirname "$out")"  # its log sits beside it
-    resume=()
-    [[ -f "$out/checkpoint/state.npz" ]] && resume=(--resume)
     timeout --signal=INT "$limit" env PYTHONPATH="$site" python3 tuning/optimize_gains.py \
-      --out "$out" "${resume[@]}" "$@" >>"$out.log" 2>&1 || echo "tune: exit $? (124: the limit)"
+      --out "$out" "$@" >>"$out.log" 2>&1 || echo "tune: exit $? (124: the limit)"
     ;;
   *)
     echo "unknown command $cmd" >&2

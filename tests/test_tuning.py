@@ -321,20 +321,37 @@ def test_path_term_zero_when_wiping_and_large_when_standing_still():
 
 def test_load_params_from_summary_and_checkpoint(tmp_path):
     tuned = {"K_max_ee": [1500.0, 900, 12, 300, 200, 250], "C_m": 1.2, "alpha": 0.5}
-    (tmp_path / "summary.json").write_text(json.dumps({"table1": {}, "tuned": tuned}))
-    (tmp_path / "params.json").write_text(json.dumps({"step": 3, "params": tuned}))
+    config = {"names": ["K_max_ee", "C_m", "alpha"]}  # what the run tuned
+    (tmp_path / "summary.json").write_text(json.dumps({"config": config, "tuned": tuned}))
+    (tmp_path / "params.json").write_text(json.dumps({"config": config, "params": tuned}))
     for f in ("summary.json", "params.json"):
         p = tuning.load_params(tmp_path / f)
         np.testing.assert_allclose(p.K_max_ee, tuned["K_max_ee"])
         assert float(p.C_m) == pytest.approx(1.2) and float(p.xi) == float(
             controller.make_params().xi
         )
-    (tmp_path / "bad.json").write_text(json.dumps({"tuned": {"C_m": -1.0}}))
-    with pytest.raises(controller.InvalidParameterError):
-        tuning.load_params(tmp_path / "bad.json")
+    # A file that misses a gain its run tuned (or, without a config, any of the default
+    # names) is an error naming it, unless Table I's value is asked for.
+    (tmp_path / "short.json").write_text(json.dumps({"tuned": tuned}))
+    with pytest.raises(tuning.TuningError, match=r"short.json gives no value for xi, gamma, K_p"):
+        tuning.load_params(tmp_path / "short.json")
+    with pytest.raises(tuning.TuningError, match="no value for K_p, K_i, delta_c"):
+        tuning.load_params(tmp_path / "short.json", fill=("xi", "gamma"))
+    p = tuning.load_params(tmp_path / "short.json", fill=("all",))
+    assert float(p.K_p[2]) == pytest.approx(controller.TABLE_I["K_p"][2])
+    with pytest.raises(tuning.TuningError, match="not tunable"):
+        tuning.load_params(tmp_path / "short.json", fill=("K_pp",))
+    (tmp_path / "bad.json").write_text(json.dumps({"tuned": {"C_m": -1.0}, "config": config}))
+    with pytest.raises(controller.InvalidParameterError, match=r"bad\.json: C_m must be > 0"):
+        tuning.load_params(tmp_path / "bad.json", fill=("all",))
     (tmp_path / "other.json").write_text("{}")
     with pytest.raises(tuning.TuningError, match="neither"):
         tuning.load_params(tmp_path / "other.json")
+    (tmp_path / "cut.json").write_text('{"tuned": {"C_m": 1.')  # a truncated file
+    with pytest.raises(tuning.TuningError, match=r"cut\.json: cannot read gains"):
+        tuning.load_params(tmp_path / "cut.json")
+    with pytest.raises(tuning.TuningError, match=r"missing\.json: cannot read gains"):
+        tuning.load_params(tmp_path / "missing.json")
 
 
 def test_loss_config_from_cli_and_json():
@@ -436,8 +453,10 @@ def test_tune_resume_continues_optimizer_state(tmp_path: pathlib.Path):
     # theta stays in its box (the fake optimum of K_max z = 2 * target is below 1 N/m in log)
     lo, _ = tuning.log_bounds(("K_max_ee",))
     assert np.all(np.asarray(resumed.theta["K_max_ee"]) >= np.asarray(lo["K_max_ee"]))
-    with pytest.raises(tuning.TuningError, match="another configuration"):
+    with pytest.raises(tuning.TuningError, match=r"learning_rate: 0.1 \(saved\) vs 0.2 \(now\)"):
         _fake_tune(tmp_path / "b", 8, resume=True, lr=0.2)
+    with pytest.raises(tuning.TuningError, match="holds a checkpoint"):  # never overwritten
+        _fake_tune(tmp_path / "b", 8, resume=False)
     # How the gradient is taken may change on resume (the same gradient): e.g. on a GPU.
     assert _fake_tune(tmp_path / "b", 7, resume=True, autodiff="reverse").resumed_from == 6
 
@@ -995,7 +1014,8 @@ def _tiny_run(path: pathlib.Path, C_m: float = 1.2) -> pathlib.Path:
     curvature of 0.3 s, tuned gains, and a transfer to keep."""
     cfg = tuning.TunerConfig(n_heldout=1, eval_duration_s=0.3, vision="oracle")
     path.mkdir()
-    summary = {"config": cfg.to_json(), "tuned": {"C_m": C_m}, "transfer": {"kept": {}}}
+    tuned = {**tuning.params_json(controller.make_params(), cfg.names), "C_m": C_m}  # every gain
+    summary = {"config": cfg.to_json(), "tuned": tuned, "transfer": {"kept": {}}}
     (path / "summary.json").write_text(json.dumps(summary))
     return path
 
@@ -1026,7 +1046,7 @@ def test_add_transfer_adds_entries_and_keeps_the_rest(tmp_path):
     assert entry["machine"]["cores"] >= 1
     assert set(tuning.GOALS) <= set(entry["goals"])
     assert entry["table1"]["summary"]["impact_peak_n"]["mean"] > 0  # it touched the surface
-    assert s["tuned"] == {"C_m": 1.2} and s["config"]["n_heldout"] == 1
+    assert s["tuned"]["C_m"] == pytest.approx(1.2) and s["config"]["n_heldout"] == 1
 
 
 @pytest.mark.slow

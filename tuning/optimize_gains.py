@@ -1,16 +1,22 @@
 """Tune VA-UFIC's K_max, C_m and signal strengths through the MJX loop: adam on gradients
 of the whole loop, or CMA-ES (evosax) with the population vmapped through the loop.
 
-    python tuning/optimize_gains.py --out results/tuning [--method adam|cmaes] [--resume]
+    python tuning/optimize_gains.py --out results/tuning [--method adam|cmaes]
     python tuning/optimize_gains.py --out /tmp/quick --quick      # the pipeline, minutes
 
 Trains on sampled curvatures (smooth law, 1 solver iteration, checkpointed steps; see
 `vaufic_jax.tuning`), then evaluates Table I and the tuned gains (the training step or
 candidate of lowest loss) on held-out curvatures with the exact law for 20 s, and with
 --transfer-contact / --transfer-reference under other contact models and in the C reference
-loop. --resume with --steps no larger than the checkpoint's re-evaluates a finished run. Writes
-DIR/checkpoint/{params.json,state.npz} after every step (generation), DIR/summary.json,
-DIR/loss.png and DIR/heldout.png.
+loop. Writes DIR/checkpoint/{params.json,state.npz} after every step (generation; both files
+or neither), DIR/summary.json, DIR/loss.png and DIR/heldout.png (each atomically) and
+DIR/run.json (the run's settings and status).
+
+The same command again continues the run from its checkpoint (after a kill, or with more
+--steps; with --steps no larger than the checkpoint's it re-evaluates a finished run). A DIR
+that holds a run of other settings is refused with the fields that differ; --force starts
+over, and --resume insists on a checkpoint to continue. DIR is locked while a run writes it.
+Before compiling, the run's cost is printed and a run past --max-hours is refused.
 
 Cost on a 2-core CPU (measured 2026-12-15, adam, the defaults: 11 curvatures x 20 s): the
 gradient compiles in ~80 s, a step takes 55-65 s, the held-out evaluation (11 curvatures x
@@ -33,8 +39,9 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 # isort: split
 import jax
 
-from vaufic_jax import controller, plots, report, tuning
+from vaufic_jax import budget, cli, controller, outputs, plots, tuning
 from vaufic_jax.contact import CONTACT_MODELS
+from vaufic_jax.tuning import checkpoint
 from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 # --quick: the whole pipeline in a few minutes on a 2-core CPU (a demonstration, not a
@@ -49,7 +56,8 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap.add_argument("--quick", action="store_true",
                     help="defaults " + ", ".join(f"--{k.replace('_', '-')} {v}"
                                                  for k, v in QUICK.items()))  # fmt: skip
-    ap.add_argument("--resume", action="store_true", help="continue from DIR/checkpoint")
+    ap.add_argument("--resume", action="store_true",
+                    help="insist on continuing DIR/checkpoint (the same command resumes anyway)")  # fmt: skip
     ap.add_argument("--method", default=d.method, choices=tuning.METHODS)
     ap.add_argument("--steps", type=int, default=d.steps, help="adam steps / CMA-ES generations")
     ap.add_argument("--n-train", type=int, default=d.n_train)
@@ -144,6 +152,10 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     ap.add_argument("--heldout-seed", type=int, default=d.heldout_seed)
     ap.add_argument("--eval-duration", type=float, default=d.eval_duration_s)
     ap.add_argument("--jax-cache", type=pathlib.Path, help="persistent compilation cache dir")
+    ap.add_argument("--max-hours", type=float, default=budget.DEFAULT_MAX_HOURS,
+                    help="refuse a run that cannot finish within this time at the fastest "
+                    "measured rate")  # fmt: skip
+    cli.add_output_flags(ap)
     if "--quick" in (sys.argv[1:] if argv is None else argv):
         ap.set_defaults(**QUICK)  # explicit flags still win
     a = ap.parse_args(argv)
@@ -174,20 +186,50 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     return cfg, a
 
 
+def run_identity(cfg: tuning.TunerConfig) -> dict:
+    """What a tuning folder holds: the configuration, less what a resume may change."""
+    return {"kind": "optimize_gains", "config": checkpoint.resume_key(cfg.to_json())}
+
+
+def _adopt(folder: pathlib.Path) -> dict | None:
+    """The run of a folder written before run manifests: its checkpoint's configuration."""
+    saved = checkpoint.read_config(folder / "checkpoint")
+    return (
+        None
+        if saved is None
+        else {"kind": "optimize_gains", "config": checkpoint.resume_key(saved)}
+    )
+
+
 def main() -> None:
     cfg, a = parse_config()
     if a.jax_cache:
         jax.config.update("jax_compilation_cache_dir", str(a.jax_cache))
-    a.out.mkdir(parents=True, exist_ok=True)
+    est = budget.check(tuning.estimate(cfg), device=jax.devices()[0], max_hours=a.max_hours,
+                       what="this tuning run")  # fmt: skip
+    with outputs.OutDir(a.out, run=run_identity(cfg), force=a.force, adopt=_adopt) as out:
+        for name in ("checkpoint", "checkpoint.new", "checkpoint.old"):
+            out.file(name)
+        if out.state == "new" and a.resume:
+            raise tuning.TuningError(f"--resume: {a.out} holds no checkpoint to continue")
+        if out.state != "new":
+            print(f"resuming {a.out} from its checkpoint (same settings)")
+            out.reopen()
+        print(f"cost: {est.text()}")
+        _run(cfg, a, out)
+
+
+def _run(cfg: tuning.TunerConfig, a: argparse.Namespace, out: outputs.OutDir) -> None:
     t0 = time.perf_counter()
-    res = tuning.tune(cfg, a.out, resume=a.resume)
+    res = tuning.tune(cfg, a.out, resume=True)
     train_s = time.perf_counter() - t0
-    plots.plot_loss(res.history, cfg.loss, a.out / "loss.png")
+    plots.plot_loss(res.history, cfg.loss, out.file("loss.png"))
 
     table1 = controller.make_params()
     summary = {
         "config": cfg.to_json(),
-        "machine": report.machine(),
+        "provenance": out.manifest["provenance"],
+        "machine": out.manifest["provenance"]["machine"],
         "train": {
             "method": cfg.method,
             "autodiff": _autodiff_used(cfg),
@@ -203,12 +245,13 @@ def main() -> None:
         "tuned": tuning.params_json(res.best_params, cfg.names),  # the best training step
         "tuned_step": res.best_step,
         "last": tuning.params_json(res.params, cfg.names),  # last update / CMA-ES mean
+        "tuned_all": controller.params_to_json(res.best_params),  # every gain the run used
     }
     if cfg.n_heldout:
         t1 = time.perf_counter()
         summary["heldout"] = ho = tuning.compare(cfg, table1, res.best_params)
         summary["heldout"]["wall_s"] = time.perf_counter() - t1
-        plots.plot_heldout(ho, ("table1", "tuned"), a.out / "heldout.png", cfg.eval_duration_s)
+        plots.plot_heldout(ho, ("table1", "tuned"), out.file("heldout.png"), cfg.eval_duration_s)
         summary["transfer"] = tuning.transfers(
             cfg, table1, res.best_params, a.transfer_contact, a.transfer_reference
         )
@@ -219,7 +262,8 @@ def main() -> None:
                     print(f"  {k:26s} table1 {g['table1']:8.4g}  tuned {g['tuned']:8.4g}  "
                           f"goal {g['goal']}: {'met' if g['met'] else 'missed'}")  # fmt: skip
     summary["wall_s"] = time.perf_counter() - t0
-    (a.out / "summary.json").write_text(json.dumps(summary, indent=1, default=_default))
+    out.write_text("summary.json", json.dumps(summary, indent=1, default=_default))
+    out.complete(steps=len(res.history))
     print(f"{summary['wall_s']:.0f} s in all; wrote {a.out}/summary.json, loss.png"
           + (", heldout.png" if cfg.n_heldout else ""))  # fmt: skip
 
@@ -239,4 +283,4 @@ def _default(o):
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -11,16 +11,16 @@ Modules (one job each; this package only re-exports):
     problem    training / held-out scenes from a seed, the training and evaluation loops
     gradients  per-environment gradients and how they combine into one batch gradient
     config     TunerConfig (what a run depends on), TuneResult
-    checkpoint save / load of a run's state (resume)
+    checkpoint save / load of a run's state (resume), both files or neither
     adam       the gradient tuner
     cmaes      CMA-ES (evosax), the population through one vmapped call of the loop
-    tuners     tune(cfg): the method cfg names
+    tuners     tune(cfg): the method cfg names; estimate(cfg): its cost
     heldout    evaluation on held-out curvatures with the exact law, paired differences
 Figures of a run are in `vaufic_jax.plots` (`plot_loss`, `plot_heldout`).
 """
 
 from vaufic_jax.tuning.adam import training_data, training_loss, tune_adam, with_reference
-from vaufic_jax.tuning.checkpoint import load_checkpoint, save_checkpoint
+from vaufic_jax.tuning.checkpoint import find_checkpoint, load_checkpoint, save_checkpoint
 from vaufic_jax.tuning.cmaes import make_population_value, tune_cmaes
 from vaufic_jax.tuning.config import METHODS, TunerConfig, TuneResult, default_population
 from vaufic_jax.tuning.gradients import (
@@ -82,7 +82,7 @@ from vaufic_jax.tuning.problem import (
     train_config,
     train_model,
 )
-from vaufic_jax.tuning.tuners import tune
+from vaufic_jax.tuning.tuners import estimate, tune
 
 __all__ = [
     "AGGREGATES",
@@ -109,8 +109,10 @@ __all__ = [
     "combine",
     "compare",
     "default_population",
+    "estimate",
     "eval_config",
     "evaluate",
+    "find_checkpoint",
     "first_order",
     "flatten_theta",
     "from_params",

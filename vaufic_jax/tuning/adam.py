@@ -37,7 +37,7 @@ import numpy as np
 import optax
 
 from vaufic_jax import controller, rollout
-from vaufic_jax.tuning.checkpoint import load_checkpoint, save_checkpoint
+from vaufic_jax.tuning.checkpoint import resume_from, save_checkpoint
 from vaufic_jax.tuning.config import TunerConfig, TuneResult
 from vaufic_jax.tuning.gradients import SAMPLED, make_value, make_value_and_grad
 from vaufic_jax.tuning.loss import ensemble_loss, make_loss_fn
@@ -162,8 +162,8 @@ def tune_adam(
     theta = cfg.start_theta()
     search = _search_state(theta, opt.init(theta))
     step0, history = 0, []
-    if resume and (ckpt / "state.npz").exists():
-        step0, theta, search, history = load_checkpoint(ckpt, cfg, search)
+    if (found := resume_from(ckpt, cfg, search, resume)) is not None:
+        step0, theta, search, history = found
 
     @jax.jit
     def update(theta, opt_state, grad):

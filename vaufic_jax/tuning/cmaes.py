@@ -30,7 +30,7 @@ import numpy as np
 
 from vaufic_jax import controller, rollout
 from vaufic_jax.tuning.adam import best_entry, training_data, training_loss
-from vaufic_jax.tuning.checkpoint import load_checkpoint, save_checkpoint
+from vaufic_jax.tuning.checkpoint import resume_from, save_checkpoint
 from vaufic_jax.tuning.config import TunerConfig, TuneResult
 from vaufic_jax.tuning.params import Theta, params_json, project, to_params
 
@@ -105,8 +105,8 @@ def tune_cmaes(
     key = jax.random.PRNGKey(cfg.seed)
     state = es.init(key, theta0, es_params)
     gen0, history = 0, []
-    if resume and (ckpt / "state.npz").exists():
-        gen0, _, state, history = load_checkpoint(ckpt, cfg, state)
+    if (found := resume_from(ckpt, cfg, state, resume)) is not None:
+        gen0, _, state, history = found
 
     @jax.jit
     def ask(state, gen):

@@ -101,19 +101,52 @@ def params_json(params: ControllerParams, names: Sequence[str]) -> dict[str, Any
     return {n: np.asarray(getattr(params, n)).tolist() for n in names}
 
 
-def load_values(path: str | pathlib.Path) -> dict[str, Any]:
-    """The tuned values {name: value} of a run: its `summary.json` ("tuned") or a
-    checkpoint's `params.json` ("params")."""
-    doc = json.loads(pathlib.Path(path).read_text())
-    values = doc.get("tuned", doc.get("params"))
+def _read_gains(path: str | pathlib.Path) -> tuple[dict[str, Any], tuple[str, ...] | None]:
+    """(values, the names the run tuned: None where the file does not say) of a gains file."""
+    path = pathlib.Path(path)
+    try:
+        doc = json.loads(path.read_text())
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as e:
+        raise TuningError(f"{path}: cannot read gains ({type(e).__name__}: {e})") from e
+    values = doc.get("tuned", doc.get("params")) if isinstance(doc, dict) else None
     if not isinstance(values, dict):
-        raise TuningError(f"{path} has neither 'tuned' (summary.json) nor 'params' (checkpoint)")
-    return values
+        raise TuningError(
+            f"{path} has neither 'tuned' (a tuning summary.json) nor 'params' (a checkpoint's "
+            "params.json)"
+        )
+    names = (doc.get("config") or {}).get("names") if isinstance(doc, dict) else None
+    return values, tuple(names) if isinstance(names, list) else None
 
 
-def load_params(path: str | pathlib.Path) -> ControllerParams:
-    """Table I with the tuned values of a run (`load_values`); validated by `make_params`."""
-    return controller.make_params(**load_values(path))
+def load_values(path: str | pathlib.Path) -> dict[str, Any]:
+    """The tuned values {name: value} of a run, as its file gives them: its `summary.json`
+    ("tuned") or a checkpoint's `params.json` ("params")."""
+    return _read_gains(path)[0]
+
+
+def load_params(path: str | pathlib.Path, fill: Sequence[str] = ()) -> ControllerParams:
+    """Table I with the tuned values of a run (`load_values`), validated by `make_params`.
+
+    The file must give every gain its run tuned (its config's `names`; a file without a
+    config: `DEFAULT_NAMES + FORCE_NAMES`), or TuningError names the missing ones. fill:
+    names to take at Table I's value where the file lacks them ("all": every one)."""
+    values, names = _read_gains(path)
+    required = names if names is not None else DEFAULT_NAMES + FORCE_NAMES
+    missing = [n for n in required if n not in values]
+    allowed = set(missing) if "all" in fill else set(fill)
+    unknown_fill = set(fill) - set(BOUNDS) - {"all"}
+    if unknown_fill:
+        raise TuningError(f"cannot fill {sorted(unknown_fill)}: not tunable ({sorted(BOUNDS)})")
+    if set(missing) - allowed:
+        raise TuningError(
+            f"{path} gives no value for {', '.join(n for n in missing if n not in allowed)}"
+            f" (required: {', '.join(required)}); add them, or take Table I's value for them "
+            "(--table1-for NAME,... or load_params(path, fill=...))"
+        )
+    try:
+        return controller.make_params(**values)
+    except controller.InvalidParameterError as e:
+        raise controller.InvalidParameterError(f"{path}: {e}") from e
 
 
 def flatten_theta(theta: Theta) -> tuple[np.ndarray, Callable[[np.ndarray], Theta]]:
