@@ -2,10 +2,17 @@
 
     python experiments/batch_eval.py --n 256 --out results/batch --chunk 64 --vision oracle
 
-writes DIR/rows.csv (one row per environment, written as chunks finish: metrics, the tanks'
-ledger, success reasons, seeds, surface, start pose, q0), DIR/summary.json (counts, success
-rates, per-kind table, distributions, machine, times, env-steps/s), DIR/summary.md (the
-per-kind table) and DIR/dist_*.png. --devices K shards each chunk over K devices; on a
+writes DIR/rows.csv (one row per environment: metrics, the tanks' ledger, success reasons,
+seeds, surface, start pose, q0), DIR/summary.json (counts, success rates, per-kind table,
+distributions, the gains used, provenance, times, env-steps/s), DIR/summary.md (the per-kind
+table) and DIR/dist_*.png, each atomically once every chunk is in. While it runs, finished
+chunks are kept in DIR/chunks/ and DIR/run.json says partial (n expected, n written): the
+same command continues a killed run from its finished chunks, to the rows an uninterrupted
+run writes. DIR is locked while a run writes it; a DIR holding another run is refused
+(--force replaces it), one holding this run finished is left as it is.
+
+Before compiling it prints the run's cost (env-steps, padding, the trajectories' memory, a
+lower bound on the time) and refuses a run that cannot fit the memory or --max-hours. --devices K shards each chunk over K devices; on a
 CPU-only machine it makes K virtual CPU devices (XLA_FLAGS, set here before jax is imported).
 --params FILE evaluates tuned gains (the summary.json of tuning/optimize_gains.py, or a
 checkpoint's params.json) instead of Table I. --indices re-runs chosen rows of an n-environment
@@ -40,17 +47,16 @@ _virtual_cpu_devices(sys.argv)
 
 import argparse
 import contextlib
-import json
 import pathlib
 
-import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
+import vaufic_jax
 
 # isort: split
 import jax
 import numpy as np
 from vaufic_jax.scenes import KINDS
 
-from vaufic_jax import batch, tuning
+from vaufic_jax import batch, budget, cli, tuning
 from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.vision.modes import IN_LOOP_MODES
 
@@ -98,14 +104,22 @@ def main() -> None:
                     help="tuned gains: a tuning summary.json or checkpoint params.json")  # fmt: skip
     ap.add_argument("--profile", type=pathlib.Path,
                     help="write an XLA profiler trace of the run here (TensorBoard / XProf)")  # fmt: skip
+    cli.add_table1_for(ap)
+    ap.add_argument("--max-hours", type=float, default=budget.DEFAULT_MAX_HOURS,
+                    help="refuse a run that cannot finish within this time at the fastest "
+                    "measured rate")  # fmt: skip
     ap.add_argument("--no-progress", action="store_true")
+    cli.add_output_flags(ap)
     args = ap.parse_args()
     if args.workers:
         ap.error(
             "--workers is gone: environments are now prepared on the device in batched JAX "
             "(vaufic_jax.batch.environments), overlapped with the rollouts; drop the flag"
         )
-    params = tuning.load_params(args.params) if args.params else None
+    try:
+        params = tuning.load_params(args.params, fill=args.table1_for) if args.params else None
+    except (tuning.TuningError, vaufic_jax.Error) as e:
+        ap.error(f"--params: {e}")
     config = batch.BatchConfig(
         n=args.n, seed=args.seed, vision=args.vision, contact=args.contact,
         duration_s=args.duration, params=params,
@@ -127,34 +141,51 @@ def main() -> None:
             ap.error(f"--indices names an environment twice: {args.indices!r}")
         if indices.size == 0 or indices.max() >= args.n:
             ap.error(f"--indices must name environments in [0, {args.n}), got {args.indices!r}")
-    args.out.mkdir(parents=True, exist_ok=True)
-    writer = batch.RowsWriter(args.out / "rows.csv")
+
+    def on_start(state, est, n_done):
+        if state == "resumed":
+            print(f"resuming {args.out}: {n_done} rows from an earlier run of this command")
+        if est is not None:
+            print(f"cost: {est.text()}")
+            if est.n_padded:
+                print(
+                    f"note: {est.n_padded} of the {est.env_steps // config.loop_config().n_steps} "
+                    f"environments computed are padding (chunks of {config.rounded_chunk()}; a "
+                    "smaller --chunk computes less)"
+                )
+
     trace = jax.profiler.trace(str(args.profile)) if args.profile else contextlib.nullcontext()
-    try:
-        with trace:
-            rows, summary = batch.evaluate(
-                config, indices=indices, progress=not args.no_progress, on_rows=writer
-            )
-    finally:
-        writer.close()
-    summary["command"] = "python experiments/batch_eval.py " + " ".join(sys.argv[1:])
-    (args.out / "summary.json").write_text(json.dumps(summary, indent=2))
-    table = batch.per_kind_table(summary)
-    (args.out / "summary.md").write_text(table + "\n")
-    batch.plot_distributions(rows, args.out)
+    with trace:
+        res = batch.evaluate_to(
+            args.out, config, indices=indices, force=args.force, max_hours=args.max_hours,
+            progress=not args.no_progress, on_start=on_start,
+        )  # fmt: skip
+    summary = res.summary
+    if res.state == "done":
+        c = summary["counts"]
+        print(
+            f"{args.out} already holds this run, complete ({c['n']} envs, {c['n_success']} "
+            "success); nothing to do (--force runs it again)"
+        )
+        return
     c, t = summary["counts"], summary["timing"]
-    print(table)
+    print(batch.per_kind_table(summary))
+    rate = (
+        f"compile {t['compile_wall_s']:.1f} s, run {t['run_s']:.1f} s, wall {t['wall_s']:.1f} s; "
+        f"{t['env_steps_per_s'] or 0:,.0f} env-steps/s end to end, "
+        f"{t['device_env_steps_per_s'] or 0:,.0f} on {len(t['devices'])} device(s) "
+        f"(idle {t['device_idle_s']:.2f} s)"
+        if "run_s" in t
+        else "no chunk left to run"
+    )
     print(
         f"{c['n']} envs: {c['n_success']} success ({summary['success_rate']:.1%}), "
         f"{c['n_setup_failed']} setup failed, {c['n_failed']} failed, {c['n_nonfinite']} "
         f"non-finite, {c['n_chunk_crashed']} in crashed chunks, {c['n_tank_crossed']} crossed "
-        f"a tank limit; compile {t['compile_wall_s']:.1f} s, run {t['run_s']:.1f} s, wall "
-        f"{t['wall_s']:.1f} s; {t['env_steps_per_s'] or 0:,.0f} env-steps/s end to end, "
-        f"{t['device_env_steps_per_s'] or 0:,.0f} on {len(t['devices'])} device(s) "
-        f"(idle {t['device_idle_s']:.2f} s)"
+        f"a tank limit; {rate}"
     )
     print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

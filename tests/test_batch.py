@@ -57,7 +57,6 @@ from vaufic_jax.batch import (
     write_rows_csv,
 )
 from vaufic_jax.batch.config import auto_chunk
-from vaufic_jax.batch.reporting import RowsWriter
 from vaufic_jax.controller import make_params
 from vaufic_jax.policy import paper_policy
 
@@ -207,12 +206,7 @@ def test_rows_csv_round_trips_floats_exactly(tmp_path):
     (back,) = list(csv.DictReader(open(tmp_path / "rows.csv")))
     assert float(back["x"]) == 0.1 + 0.2 and math.isnan(float(back["y"]))
     assert back["ok"] == "True" and back["kind"] == "flat"
-    w = RowsWriter(tmp_path / "stream.csv")
-    w(rows)
-    w([{**rows[0], "index": 1}])
-    w.close()
-    back = list(csv.DictReader(open(tmp_path / "stream.csv")))
-    assert [int(r["index"]) for r in back] == [0, 1] and float(back[1]["x"]) == 0.1 + 0.2
+    assert back["chunk_error"] == ""  # the column is there whether or not a chunk crashed
 
 
 def _fake_chunk(indices: np.ndarray, size: int):

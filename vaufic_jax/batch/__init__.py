@@ -7,7 +7,8 @@ Environment i depends on (seed, i) alone; environments are prepared on the devic
 JAX (surfaces, IK, start checks: `environments`), rolled out in sharded chunks that overlap
 with preparation and row building (`running`), with metrics, the tanks' ledger and the
 success reasons computed on the device (`checks`), and reported as rows, a summary, CSV and
-plots (`reporting`). Settings are one validated `BatchConfig` (`config`).
+plots (`reporting`). Settings are one validated `BatchConfig` (`config`). Into a result
+folder, locked, written atomically and resumable after a kill: `evaluate_to` (`folder`).
 """
 
 from .checks import REASONS
@@ -20,8 +21,8 @@ from .config import (
     round_chunk,
 )
 from .environments import SETUP_REASONS, EnvBatch, envs_from_surfaces, make_envs
+from .folder import FolderResult, evaluate_to, run_identity
 from .reporting import (
-    RowsWriter,
     metric_columns,
     passivity_summary,
     per_kind_table,
@@ -38,19 +39,21 @@ __all__ = [
     "BatchConfig",
     "BatchConfigError",
     "EnvBatch",
+    "FolderResult",
     "ProgramCache",
-    "RowsWriter",
     "StartJitter",
     "SuccessCriteria",
     "envs_from_surfaces",
     "evaluate",
     "evaluate_envs",
+    "evaluate_to",
     "make_envs",
     "metric_columns",
     "passivity_summary",
     "per_kind_table",
     "plot_distributions",
     "round_chunk",
+    "run_identity",
     "summarize",
     "write_rows_csv",
 ]

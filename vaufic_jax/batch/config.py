@@ -19,7 +19,7 @@ import numpy as np
 
 from vaufic_jax import rollout, sensing
 from vaufic_jax.contact import SmoothContactParams
-from vaufic_jax.controller import ControllerOptions, ControllerParams
+from vaufic_jax.controller import ControllerOptions, ControllerParams, params_to_json
 from vaufic_jax.controller.params import InvalidParameterError
 from vaufic_jax.errors import Error
 from vaufic_jax.experiment import StartPose
@@ -258,12 +258,13 @@ class BatchConfig:
         return round_chunk(self.chunk_size, len(devices))
 
     def to_json(self) -> dict:
-        """The settings as JSON-able data (for summary.json)."""
+        """The settings as JSON-able data (for summary.json), the gains used included."""
         return dict(
             n=int(self.n), seed=int(self.seed), vision=self.vision, contact=self.contact,
             smooth_contact=dataclasses.asdict(self.smooth_contact),
             duration_s=float(self.duration_s), record_every=int(self.record_every),
             options=repr(self.options), params_default=self.params is None,
+            params=params_to_json(self.controller_params()),
             chunk_size=self.rounded_chunk(), devices=[str(x) for x in self.resolved_devices()],
             kinds=list(self.kinds), start_jitter=dataclasses.asdict(self.start_jitter),
             observer_noise_nm=float(self.observer_noise_nm),

@@ -292,38 +292,13 @@ def _csv_value(v: Any) -> Any:
     return repr(v) if isinstance(v, float) else v
 
 
-class RowsWriter:
-    """rows.csv written as rows come (`on_rows` of `evaluate`): floats with repr (exact round
-    trip), nan as nan. The columns are those of the first rows written (every row has them)."""
-
-    def __init__(self, path: pathlib.Path) -> None:
-        self.path = pathlib.Path(path)
-        self._f = open(self.path, "w", newline="")
-        self._w: csv.DictWriter | None = None
-
-    def __call__(self, rows: list[dict[str, Any]]) -> None:
-        if not rows:
-            return
-        if self._w is None:
-            cols: list[str] = []
-            for r in rows:
-                cols += [c for c in r if c not in cols]
-            cols += [c for c in ("chunk_error",) if c not in cols]
-            self._w = csv.DictWriter(self._f, fieldnames=cols, restval="", extrasaction="ignore")
-            self._w.writeheader()
-        for r in rows:
-            self._w.writerow({k: _csv_value(v) for k, v in r.items()})
-        self._f.flush()
-
-    def close(self) -> None:
-        self._f.close()
-
-
 def write_rows_csv(rows: list[dict[str, Any]], path: pathlib.Path) -> None:
-    """rows.csv: one line per env; floats written with repr (exact round trip), NaN as nan."""
+    """rows.csv: one line per env; floats written with repr (exact round trip), NaN as nan.
+    The columns are every row's, in order, and `chunk_error` (empty unless a chunk crashed)."""
     cols: list[str] = []
     for r in rows:
         cols += [c for c in r if c not in cols]
+    cols += [c for c in ("chunk_error",) if c not in cols]
     with open(path, "w", newline="") as f:
         w = csv.DictWriter(f, fieldnames=cols, restval="")
         w.writeheader()

@@ -283,7 +283,8 @@ def _pipeline(
     return rows, timing
 
 
-def _check_indices(indices, n: int | None) -> np.ndarray:
+def check_indices(indices, n: int | None) -> np.ndarray:
+    """indices (None: 0 .. n - 1) as int32, checked: 1-D, non-empty, distinct, in [0, 2**31)."""
     idx = np.arange(n) if indices is None else np.asarray(indices)
     if idx.ndim != 1 or idx.size == 0 or not np.issubdtype(idx.dtype, np.integer):
         raise BatchConfigError(f"indices must be a non-empty 1-D integer array, got {indices!r}")
@@ -306,7 +307,7 @@ def evaluate(
     are ready (to write them as they come). Raises BatchConfigError before compiling."""
     t0 = time.perf_counter()
     config.validate()
-    idx = _check_indices(indices, config.n)
+    idx = check_indices(indices, config.n)
     cache = ProgramCache() if cache is None else cache
     programs = _Programs(config, cache, prepare=True)
     size = programs.size
@@ -348,7 +349,7 @@ def evaluate_envs(
     t0 = time.perf_counter()
     config.validate()
     host = jax.device_get(envs)
-    idx = _check_indices(np.asarray(host.index), None)
+    idx = check_indices(np.asarray(host.index), None)
     cache = ProgramCache() if cache is None else cache
     programs = _Programs(config, cache, prepare=False)
     size = programs.size

@@ -1,0 +1,164 @@
+"""A batched evaluation into a result folder that a kill cannot corrupt and a re-run resumes.
+
+    result = batch.evaluate_to("results/batch", BatchConfig(n=256, vision="oracle"))
+    result.state     # "new", "resumed" or "done" (this run had already finished there)
+
+The folder (`outputs.OutDir`: locked, with a run manifest) holds, while the run goes on,
+DIR/chunks/chunk_NNNNN.json: the rows of each finished chunk, written atomically as it
+finishes, and the manifest's progress (n_expected, n_written). A killed run is marked
+partial; the same run into the same folder (same settings, gains, indices and code: rows
+must be bit-identical) continues from the chunks it finished. The remaining chunks are the
+original chunks (same size, same indices, same padding), so they run the same compiled
+program and their rows are bit-identical to an uninterrupted run's (`running` module doc).
+When every chunk is in, rows.csv, summary.json, summary.md and dist_*.png are written
+(each atomically), the run is marked complete, and the chunk files go.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import pathlib
+import shutil
+from typing import Any
+
+import numpy as np
+
+from vaufic_jax import budget, outputs
+
+from . import reporting, running
+from .config import BatchConfig
+
+CHUNKS = "chunks"
+
+
+@dataclasses.dataclass(frozen=True)
+class FolderResult:
+    """rows (sorted by index; None when state is "done"), summary, state, estimate."""
+
+    rows: list[dict[str, Any]] | None
+    summary: dict[str, Any]
+    state: str
+    estimate: budget.Estimate | None = None
+
+
+def run_identity(config: BatchConfig, indices: np.ndarray | None) -> dict[str, Any]:
+    """What a batch run's rows depend on: its settings (the gains' values, the chunk size
+    and the devices included: another program rounds differently), its indices and the code
+    (`outputs.code_version`). pipeline_depth changes only the overlap, not a row."""
+    settings = config.to_json()
+    settings.pop("pipeline_depth")
+    return {
+        "kind": "batch_eval",
+        "settings": settings,
+        "indices": None if indices is None else np.asarray(indices).tolist(),
+        "code": outputs.code_version(),
+    }
+
+
+def plan_chunks(config: BatchConfig, idx: np.ndarray) -> list[np.ndarray]:
+    """The run's chunks, as `running.evaluate` cuts them: consecutive slices of the indices."""
+    size = config.rounded_chunk()
+    return [idx[i : i + size] for i in range(0, len(idx), size)]
+
+
+def estimate(config: BatchConfig, n_envs: int) -> budget.Estimate:
+    """The cost of n_envs environments of `config` (`budget.estimate`)."""
+    loop = config.loop_config()
+    return budget.estimate(
+        n_envs=n_envs,
+        chunk_size=config.rounded_chunk(),
+        n_steps=loop.n_steps,
+        record_every=loop.record_every,
+        devices=config.resolved_devices(),
+        chunks_in_flight=config.pipeline_depth,
+    )
+
+
+def _chunk_name(k: int) -> str:
+    return f"{CHUNKS}/chunk_{k:05d}.json"
+
+
+def _load_chunks(out: outputs.OutDir, chunks: list[np.ndarray]) -> dict[int, list[dict]]:
+    """The rows of the chunks an earlier, stopped run of the same settings finished."""
+    done: dict[int, list[dict]] = {}
+    folder = out.path / CHUNKS
+    if not folder.is_dir():
+        return done
+    for path in sorted(folder.glob("chunk_*.json")):
+        doc = outputs.read_json(path, "chunk file")
+        k = doc.get("chunk") if isinstance(doc, dict) else None
+        rows = doc.get("rows") if isinstance(doc, dict) else None
+        ok = isinstance(k, int) and 0 <= k < len(chunks) and isinstance(rows, list)
+        if not ok or [r.get("index") for r in rows] != chunks[k].tolist():
+            raise outputs.OutDirError(
+                f"{path} does not hold chunk {k} of this run: --force to start the run over"
+            )
+        done[k] = rows
+    return done
+
+
+def evaluate_to(
+    out_dir: str | pathlib.Path,
+    config: BatchConfig,
+    *,
+    indices: np.ndarray | None = None,
+    force: bool = False,
+    max_hours: float = budget.DEFAULT_MAX_HOURS,
+    cache: running.ProgramCache | None = None,
+    progress: bool = True,
+    on_start: Any = None,
+) -> FolderResult:
+    """`running.evaluate` into `out_dir` (module doc): resumable, locked, atomic.
+
+    Raises before compiling: BatchConfigError (settings), budget.BudgetError (the run cannot
+    fit the memory or max_hours; checked before the folder is touched), outputs.OutDirError
+    (the folder is in use or holds another run; force replaces it). on_start(state, estimate, n_done) is called once the folder is
+    claimed and before anything compiles (the CLI prints from it)."""
+    config.validate()
+    idx = running.check_indices(indices, config.n)
+    chunks = plan_chunks(config, idx)
+    device = config.resolved_devices()[0]
+    budget.check(estimate(config, len(idx)), device=device, max_hours=max_hours)
+    with outputs.OutDir(out_dir, run=run_identity(config, indices), force=force) as out:
+        if out.state == "done":
+            summary = outputs.read_json(out.path / "summary.json", "summary")
+            return FolderResult(None, summary, "done")
+        done = _load_chunks(out, chunks) if out.state == "resume" else {}
+        todo = [k for k in range(len(chunks)) if k not in done]
+        est = estimate(config, sum(len(chunks[k]) for k in todo)) if todo else None
+        n_done = sum(len(r) for r in done.values())
+        out.progress(n_expected=len(idx), n_written=n_done, n_chunks=len(chunks))
+        if on_start is not None:
+            on_start("resumed" if done else "new", est, n_done)
+        first = {int(chunks[k][0]): k for k in todo}
+        timing: dict[str, Any] = {}
+
+        def write_chunk(rows: list[dict[str, Any]]) -> None:
+            k = first[rows[0]["index"]]
+            assert [r["index"] for r in rows] == chunks[k].tolist(), "chunks out of plan"
+            out.write_text(_chunk_name(k), outputs.dumps({"chunk": k, "rows": rows}))
+            done[k] = rows
+            out.progress(n_written=sum(len(r) for r in done.values()))
+
+        if todo:
+            _, part = running.evaluate(
+                config, indices=np.concatenate([chunks[k] for k in todo]), cache=cache,
+                progress=progress, on_rows=write_chunk,
+            )  # fmt: skip
+            timing = part["timing"]
+        rows = sorted((r for k in sorted(done) for r in done[k]), key=lambda r: r["index"])
+        timing["n_rows_resumed"] = n_done
+        settings = config.to_json()
+        if indices is not None:
+            settings["indices"] = idx.tolist()
+        summary = reporting.summarize(rows, settings=settings, timing=timing)
+        summary["provenance"] = out.manifest["provenance"]
+        with out.target("rows.csv") as tmp:
+            reporting.write_rows_csv(rows, tmp)
+        out.write_json("summary.json", summary)
+        out.write_text("summary.md", reporting.per_kind_table(summary) + "\n")
+        for path in reporting.plot_distributions(rows, out.path):
+            out.file(path.name)
+        out.complete(n_written=len(rows))
+        shutil.rmtree(out.path / CHUNKS, ignore_errors=True)
+        return FolderResult(rows, summary, "resumed" if n_done else "new", est)
