@@ -17,7 +17,6 @@ scenarios only; --scenarios "" none.
 
 import argparse
 import dataclasses
-import json
 import pathlib
 import sys
 import time
@@ -27,7 +26,7 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 # isort: split
 from vaufic_jax.scenes import KINDS
 
-from vaufic_jax import ablation, batch, plots, report
+from vaufic_jax import ablation, batch, budget, cli, outputs, plots, report
 from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.experiment import ABLATIONS
 from vaufic_jax.scenarios import SCENARIOS
@@ -52,12 +51,14 @@ def main() -> None:
     ap.add_argument("--replicates", type=int, default=16, help="jittered copies per scenario")
     ap.add_argument("--figures-per-kind", action="store_true")
     ap.add_argument("--no-progress", action="store_true")
+    cli.add_output_flags(ap)
     args = ap.parse_args()
     names = tuple(a.strip() for a in args.ablations.split(",") if a.strip())
     scenario_names = tuple(a.strip() for a in args.scenarios.split(",") if a.strip())
     study = ablation.ScenarioStudy(replicates=args.replicates, seed=args.seed,
                                    vision=args.vision, contact=args.contact,
                                    duration_s=args.duration)  # fmt: skip
+    config = None
     try:
         ablation.variants(names)
         bad = [n for n in scenario_names if n not in SCENARIOS]
@@ -71,21 +72,43 @@ def main() -> None:
             ).validate()  # fmt: skip
     except (batch.BatchConfigError, ablation.AblationError) as e:
         ap.error(str(e))
-    args.out.mkdir(parents=True, exist_ok=True)
+    if config is not None:
+        variants = ablation.ablation_configs(config, names).values()
+        est = budget.total([batch.estimate(c, c.n) for c in variants])
+        budget.check(est, device=config.resolved_devices()[0], what="this ablation study")
+        print(f"cost of the sampled curvatures: {est.text()}")
+    with cli.output_folder(args, __file__) as out:
+        if out.state == "done":
+            print(cli.done_message(out))
+            return
+        _run(args, out, config, names, scenario_names, study)
+        out.complete()
+
+
+def _run(
+    args: argparse.Namespace,
+    out: outputs.OutDir,
+    config: batch.BatchConfig | None,
+    names: tuple[str, ...],
+    scenario_names: tuple[str, ...],
+    study: ablation.ScenarioStudy,
+) -> None:
     t0 = time.perf_counter()
     results, table = {}, {}
     if args.n:
         configs = ablation.ablation_configs(config, names)
         results = ablation.run_variants(configs, progress=not args.no_progress)
         for name, rows in results.items():
-            batch.write_rows_csv(rows, args.out / f"rows_{name}.csv")
+            with out.target(f"rows_{name}.csv") as tmp:
+                batch.write_rows_csv(rows, tmp)
         table = ablation.compare(results, group_by="kind", n_boot=args.n_boot, seed=args.seed)
     t1 = time.perf_counter()
     scen, scen_table = {}, {}
     if scenario_names:
         scen = ablation.run_scenarios(study, scenario_names, names)
         for name, rows in scen.items():
-            batch.write_rows_csv(rows, args.out / f"scenario_rows_{name}.csv")
+            with out.target(f"scenario_rows_{name}.csv") as tmp:
+                batch.write_rows_csv(rows, tmp)
         scen_table = ablation.compare(scen, group_by="scenario", n_boot=args.n_boot, seed=args.seed)
     wall_s = time.perf_counter() - t0
     everything = {**{f"sampled/{v}": r for v, r in results.items()},
@@ -94,7 +117,7 @@ def main() -> None:
     success = {v: sum(r.get("success", False) for r in rows) / len(rows)
                for v, rows in everything.items()}  # fmt: skip
     mach = report.machine()
-    out = {
+    doc = {
         "settings": config.to_json() if args.n else None,
         "scenario_study": dataclasses.asdict(study) | {"scenarios": list(scenario_names)},
         "ablations": {v: repr(o) for v, o in ablation.variants(names).items()},
@@ -108,7 +131,7 @@ def main() -> None:
         "date": mach["date"],
         "command": "python experiments/ablations.py " + " ".join(sys.argv[1:]),
     }
-    (args.out / "study.json").write_text(json.dumps(out, indent=2))
+    out.write_json("study.json", doc)
     md = [f"# Ablation study: {args.n} curvatures and {len(scenario_names)} scenarios x "
           f"{args.replicates} x {args.duration:g} s, {args.vision} vision, {args.contact} "
           f"contact ({mach['date']})", "",
@@ -125,18 +148,18 @@ def main() -> None:
     for v, p in passivity.items():
         mx = "-" if p["max_excess_j"] is None else f"{p['max_excess_j']:.3g}"
         md.append(f"| {v} | {success[v]:.1%} | {p['n_excess']} / {p['n_checked']} | {mx} |")
-    (args.out / "study.md").write_text("\n".join(md) + "\n")
+    out.write_text("study.md", "\n".join(md) + "\n")
     figures = [("all", table)] if table else []
     if args.figures_per_kind:
         figures += [(g, table) for g in table if g != "all"]
     figures += [(f"scenario_{g}", scen_table) for g in scen_table if g != "all"]
     for g, tab in figures:
         key = g.removeprefix("scenario_") if g.startswith("scenario_") else g
-        plots.plot_ablation(tab[key], ablation.STUDY_METRICS, args.out / f"ablation_{g}.png",
+        plots.plot_ablation(tab[key], ablation.STUDY_METRICS, out.file(f"ablation_{g}.png"),
                             title=f"Ablation - VA-UFIC, {g}, paired (95 % CI; red: worse)")  # fmt: skip
     print("\n".join(md))
     print(f"wall {wall_s:.0f} s; wrote {args.out}")
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -18,7 +18,6 @@ Writes DIR/analytic_pad.{json,md}.
 """
 
 import argparse
-import json
 import pathlib
 
 import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
@@ -28,7 +27,7 @@ import jax.numpy as jnp
 import numpy as np
 from vaufic_jax.scenes import surfaces
 
-from vaufic_jax import controller, experiment, report
+from vaufic_jax import cli, controller, experiment, outputs, report
 from vaufic_jax.policy import WipingPolicy, paper_policy
 from vaufic_jax.reference.loop import reference_rollout
 
@@ -94,20 +93,30 @@ def markdown(rows: list[dict]) -> str:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--out", type=pathlib.Path, required=True)
+    cli.add_output_flags(ap)
     a = ap.parse_args()
+    with cli.output_folder(a, __file__) as out:
+        if out.state == "done":
+            print(cli.done_message(out))
+            return
+        _measure_all(out)
+        out.complete()
+    print(f"wrote {a.out}/analytic_pad.json, analytic_pad.md")
+
+
+def _measure_all(out: outputs.OutDir) -> None:
     rows = []
     for scale, fr in VARIANTS:
         rows.append(measure(scale, fr))
         print(markdown(rows[-1:]).splitlines()[-1], flush=True)
-    a.out.mkdir(parents=True, exist_ok=True)
     doc = {"machine": report.machine(), "rows": rows}
-    (a.out / "analytic_pad.json").write_text(json.dumps(doc, indent=1))
-    (a.out / "analytic_pad.md").write_text(
+    out.write_json("analytic_pad.json", doc)
+    out.write_text(
+        "analytic_pad.md",
         "# The mujoco_analytic pad per variant (C reference loop, Table I, oracle vision)\n\n"
-        f"{markdown(rows)}\n"
+        f"{markdown(rows)}\n",
     )
-    print(f"wrote {a.out}/analytic_pad.json, analytic_pad.md")
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

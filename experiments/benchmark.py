@@ -60,8 +60,9 @@ import mujoco.rollout
 import numpy as np
 from mujoco import mjx
 
-from vaufic_jax import controller, experiment, report, rollout
+from vaufic_jax import cli, controller, experiment, outputs, report, rollout
 from vaufic_jax.contact import CONTACT_MODELS, contact_model, mujoco_analytic, smooth
+from vaufic_jax.plots import save_figure
 from vaufic_jax.policy import paper_policy
 from vaufic_jax.reference import numpy_controller as npc
 from vaufic_jax.reference import reference_rollout_like
@@ -401,8 +402,7 @@ def plot(out: dict, path: pathlib.Path) -> None:
     handles = [h for a in (ax2, ax3) for h in a.get_legend_handles_labels()[0]]
     ax2.legend(handles, [h.get_label() for h in handles], fontsize=8, loc="center left")
     fig.tight_layout()
-    fig.savefig(path, dpi=120)
-    plt.close(fig)
+    save_figure(fig, path, dpi=120)
 
 
 def measure_mode(args, contact: str, batches: list[int]) -> dict:
@@ -473,7 +473,7 @@ def measure_mode(args, contact: str, batches: list[int]) -> dict:
         mjx_loop=loop,
     )  # fmt: skip
     if best is not None and not args.no_profile:
-        state_file = args.out / f"profile_states_{contact}.json"
+        state_file = args.cache_dir / f"profile_states_{contact}.json"  # the worker's input
         state_file.write_text(json.dumps({
             "contact": dict(qpos=q_contact.tolist(), ctrl=tau_contact.tolist()),
             "free": dict(qpos=d0.qpos.tolist(), ctrl=d0.qfrc_bias.tolist()),
@@ -525,6 +525,7 @@ def main() -> None:
     ap.add_argument("--worker", choices=["loop", "profile"], help=argparse.SUPPRESS)
     ap.add_argument("--batch", type=int, help=argparse.SUPPRESS)
     ap.add_argument("--state", type=pathlib.Path, help=argparse.SUPPRESS)
+    cli.add_output_flags(ap)
     args = ap.parse_args()
     if args.worker:
         res = (worker_loop if args.worker == "loop" else worker_profile)(args)
@@ -534,7 +535,15 @@ def main() -> None:
     for c in contacts:
         contact_model(c)  # raises ContactConfigError before any measurement
 
-    args.out.mkdir(parents=True, exist_ok=True)
+    with cli.output_folder(args, __file__) as out_dir:
+        if out_dir.state == "done":
+            print(cli.done_message(out_dir))
+            return
+        _measure(args, contacts, out_dir)
+        out_dir.complete()
+
+
+def _measure(args: argparse.Namespace, contacts: list[str], out_dir: outputs.OutDir) -> None:
     # The workers share a fresh compilation cache: every batch size of the sweep compiles
     # from scratch (its compile time is real), and the profile's loop at the best batch, a
     # program the sweep already compiled, loads from it.
@@ -545,22 +554,24 @@ def main() -> None:
         for b in (args.batches or (CPU_BATCHES if backend == "cpu" else GPU_BATCHES)).split(",")
     ]
     t_start = time.perf_counter()
-    out = dict(
-        command=" ".join(sys.argv),
-        machine=report.machine(),
-        backend=backend,
-        load_average_before=os.getloadavg(),
-        by_contact={c: measure_mode(args, c, batches) for c in contacts},
-    )
+    try:
+        out = dict(
+            command=" ".join(sys.argv),
+            machine=report.machine(),
+            backend=backend,
+            load_average_before=os.getloadavg(),
+            by_contact={c: measure_mode(args, c, batches) for c in contacts},
+        )
+    finally:
+        shutil.rmtree(args.cache_dir, ignore_errors=True)
     out["load_average_after"] = os.getloadavg()
     out["wall_s"] = time.perf_counter() - t_start
-    shutil.rmtree(args.cache_dir, ignore_errors=True)
-    (args.out / "throughput.json").write_text(json.dumps(out, indent=2))
+    out_dir.write_json("throughput.json", out)
     for c, res in out["by_contact"].items():
-        plot(res, args.out / f"throughput_{c}.png")
+        plot(res, out_dir.file(f"throughput_{c}.png"))
     print(json.dumps({c: r.get("summary", {}) for c, r in out["by_contact"].items()}, indent=2))
     print(f"wrote {args.out / 'throughput.json'} and the plots in {out['wall_s']:.0f} s")
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -21,7 +21,6 @@ the paper: D (xdot_d - xdot)). Writes DIR/chatter.json, DIR/chatter.md and DIR/c
 """
 
 import argparse
-import json
 import pathlib
 import platform
 import sys
@@ -33,7 +32,7 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 import jax
 import numpy as np
 
-from vaufic_jax import controller, metrics, tuning
+from vaufic_jax import cli, controller, metrics, outputs, plots, tuning
 from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.policy import wiping_policy
 from vaufic_jax.tuning.problem import eval_config, eval_model, make_rollout_batch, scenes_from_seed
@@ -161,7 +160,7 @@ def write_md(path: pathlib.Path, doc: dict) -> None:
                 f"{r['true_total_rms_n']:.2f} / {r['true_slow_rms_n']:.3f} / {r['true_fast_rms_n']:.2f}"
             )  # fmt: skip
         lines.append(f"| {kind} | " + " | ".join(cells) + " |")
-    path.write_text("\n".join(lines) + "\n")
+    outputs.write_atomic(path, "\n".join(lines) + "\n")
 
 
 def plot(path: pathlib.Path, traces: dict, spectra: dict, kind: str) -> None:
@@ -186,7 +185,7 @@ def plot(path: pathlib.Path, traces: dict, spectra: dict, kind: str) -> None:
             title="settled error, mean over curvatures")  # fmt: skip
     ax1.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    plots.save_figure(fig, path, dpi=130)
 
 
 def main() -> None:
@@ -204,6 +203,7 @@ def main() -> None:
                     help="the wiping circle's angular rate, rad/s (the paper's: 2)")  # fmt: skip
     ap.add_argument("--damp-velocity-error", action="store_true",
                     help="outside the paper: damp xdot_d - xdot (ControllerOptions)")  # fmt: skip
+    cli.add_output_flags(ap)
     args = ap.parse_args()
     if not args.omega > 0:
         ap.error(f"--omega must be > 0 rad/s, got {args.omega}")
@@ -223,9 +223,18 @@ def main() -> None:
             ap.error(f"none of --kinds {args.kinds} among the held-out kinds {kinds}")
         scenes, keys = jax.tree.map(lambda a: a[np.asarray(keep)], (scenes, keys))
         kinds = tuple(kinds[i] for i in keep)
+    with cli.output_folder(args, __file__) as out:
+        if out.state == "done":
+            print(cli.done_message(out))
+            return
+        _run(args, out, cands, config, scenes, keys, kinds)
+        out.complete()
+    print((args.out / "chatter.md").read_text())
+
+
+def _run(args, out: outputs.OutDir, cands: dict, config, scenes, keys, kinds: tuple) -> None:
     policy = wiping_policy(omega_rad_s=args.omega)
     fn = make_rollout_batch(eval_model(), config, policy, env_batch=1)
-    args.out.mkdir(parents=True, exist_ok=True)
     doc = {
         "command": " ".join(["python", "experiments/chatter.py", *sys.argv[1:]]),
         "contact": args.contact, "n": args.n, "duration_s": args.duration, "vision": args.vision,
@@ -243,7 +252,8 @@ def main() -> None:
         rows, errs = zip(
             *(env_row(tr, i, k, config.dt_s) for i, k in enumerate(kinds)), strict=True
         )
-        doc["candidates"][name] = {"mean": means(rows), "per_env": list(rows), "wall_s": wall}
+        doc["candidates"][name] = {"mean": means(rows), "per_env": list(rows), "wall_s": wall,
+                                   "params": controller.params_to_json(params)}  # fmt: skip
         traces[name] = tuple(
             np.asarray(a[flat]) for a in (tr.t_s, tr.f_true_ee[..., 2], tr.rho_frc * tr.f_d_ee[..., 2])
         )  # fmt: skip
@@ -252,11 +262,10 @@ def main() -> None:
         print(f"{name}: true {m['true_total_rms_n']:.3f} N (< 5 Hz {m['true_slow_rms_n']:.3f}, "
               f"> 5 Hz {m['true_fast_rms_n']:.3f}), off {m['off_surface_fraction']:.3f}, "
               f"{wall:.0f} s", flush=True)  # fmt: skip
-    (args.out / "chatter.json").write_text(json.dumps(doc, indent=1))
-    write_md(args.out / "chatter.md", doc)
-    plot(args.out / "chatter.png", traces, spectra, kinds[flat])
-    print((args.out / "chatter.md").read_text())
+    out.write_json("chatter.json", doc)
+    write_md(out.file("chatter.md"), doc)
+    plot(out.file("chatter.png"), traces, spectra, kinds[flat])
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

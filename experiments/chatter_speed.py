@@ -1,13 +1,14 @@
 """The pad's force chatter against the speed it slides at, over several chatter.py runs.
 
-    python experiments/chatter_speed.py --out experiments/results/chatter_speed \\
+    python experiments/chatter_speed.py --out experiments/results/chatter_speed/summary \\
         experiments/results/chatter_speed/{omega2,omega1.5,omega1,omega0.5,velocity_error}
 
 Reads each DIR/chatter.json (`experiments/chatter.py`) and puts every candidate on one
 pair of axes, whatever set its speed (a gain, the circle's rate --omega, or
 --damp-velocity-error): the settled true force error's RMS against the mean tangential speed
 of the ee (`metrics.sliding_speed_m_s`), means over the run's curvatures and each curvature
-on its own. Writes DIR/speed.md (the candidates sorted by speed) and DIR/speed.png.
+on its own. Writes DIR/speed.md (the candidates sorted by speed) and DIR/speed.png; the runs
+must lie outside DIR.
 """
 
 import argparse
@@ -15,6 +16,8 @@ import json
 import pathlib
 
 import numpy as np
+
+from vaufic_jax import cli, outputs
 
 
 def load(runs: list[pathlib.Path]) -> list[dict]:
@@ -48,7 +51,7 @@ def write_md(path: pathlib.Path, rows: list[dict]) -> None:
             f"| {m['true_fast_rms_n']:.2f} | {m['off_surface_fraction']:.4f} "
             f"| {m['motion_mae_x_mm']:.1f} / {m['motion_mae_y_mm']:.1f} |"
         )
-    path.write_text("\n".join(lines) + "\n")
+    outputs.write_atomic(path, "\n".join(lines) + "\n")
 
 
 def plot(path: pathlib.Path, rows: list[dict]) -> None:
@@ -72,23 +75,35 @@ def plot(path: pathlib.Path, rows: list[dict]) -> None:
     ax.grid(alpha=0.3)
     ax.legend(fontsize=7)
     fig.tight_layout()
-    fig.savefig(path, dpi=130)
+    with outputs.atomic_target(path) as tmp:
+        fig.savefig(tmp, dpi=130)
+    plt.close(fig)
 
 
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--out", type=pathlib.Path, required=True)
     ap.add_argument("runs", nargs="+", type=pathlib.Path, help="chatter.py output folders")
+    cli.add_output_flags(ap)
     args = ap.parse_args()
     missing = [str(r) for r in args.runs if not (r / "chatter.json").is_file()]
     if missing:
         ap.error(f"no chatter.json in {', '.join(missing)}")
+    out_dir = args.out.resolve()
+    inside = [str(r) for r in args.runs if out_dir in (r.resolve(), *r.resolve().parents)]
+    if inside:
+        ap.error(f"--out {args.out} holds the runs {', '.join(inside)}, but may hold this "
+                 "script's outputs only (--force would remove them): choose another --out")  # fmt: skip
     rows = load(args.runs)
-    args.out.mkdir(parents=True, exist_ok=True)
-    write_md(args.out / "speed.md", rows)
-    plot(args.out / "speed.png", rows)
+    with cli.output_folder(args, __file__) as out:
+        if out.state == "done":
+            print(cli.done_message(out))
+            return
+        write_md(out.file("speed.md"), rows)
+        plot(out.file("speed.png"), rows)
+        out.complete()
     print((args.out / "speed.md").read_text())
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -22,7 +22,6 @@ curved surfaces (docs/contact.md, "What makes it chatter").
 import argparse
 import dataclasses
 import itertools
-import json
 import pathlib
 
 import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
@@ -34,7 +33,7 @@ import numpy as np
 from chatter import candidates, env_row  # experiments/chatter.py: the same row and gains
 from vaufic_jax.scenes import KINDS, surfaces
 
-from vaufic_jax import robot, rollout
+from vaufic_jax import cli, controller, outputs, robot, rollout
 from vaufic_jax.policy import paper_policy
 from vaufic_jax.reference.loop import reference_rollout_like
 from vaufic_jax.tuning.problem import eval_config, make_rollout_batch, scenes_from_seed
@@ -108,8 +107,19 @@ def main() -> None:
     ap.add_argument("--gains", nargs="*", default=[], help="NAME=PATH of tuned gains")
     ap.add_argument("--loop", choices=("reference", "mjx"), default="reference",
                     help="the C reference loop (float64) or the MJX loop (float32)")  # fmt: skip
+    cli.add_output_flags(ap)
     a = ap.parse_args()
     params = candidates(argparse.Namespace(gains=a.gains, vary=[]))
+    with cli.output_folder(a, __file__) as out:
+        if out.state == "done":
+            print(cli.done_message(out))
+            return
+        _run(a, out, params)
+        out.complete()
+    print(f"wrote {a.out}/pad_contact.json, pad_contact.md")
+
+
+def _run(a: argparse.Namespace, out: outputs.OutDir, params: dict) -> None:
     scenes, keys, kinds = scenes_from_seed(HELDOUT_SEED, len(KINDS), stratify=True)
     scene, key = jax.tree.map(lambda x: x[kinds.index("flat")], (scenes, keys))
     base = list(itertools.product(("hfield", "plane"), ("pyramidal", "elliptic"), (0.5,)))
@@ -123,16 +133,16 @@ def main() -> None:
         row = runners[geom, cone, mu](params[name])
         rows.append({"gains": name, "geom": geom, "cone": cone, "friction": mu, **row})
         print(markdown(rows[-1:]).splitlines()[-1], flush=True)
-    a.out.mkdir(parents=True, exist_ok=True)
     doc = {"kind": "flat", "heldout_seed": HELDOUT_SEED, "duration_s": a.duration,
-           "gains": a.gains, "loop": a.loop, "vision": "oracle", "rows": rows}  # fmt: skip
-    (a.out / "pad_contact.json").write_text(json.dumps(doc, indent=1))
-    (a.out / "pad_contact.md").write_text(
+           "gains": a.gains, "loop": a.loop, "vision": "oracle", "rows": rows,
+           "params": {n: controller.params_to_json(p) for n, p in params.items()}}  # fmt: skip
+    out.write_json("pad_contact.json", doc)
+    out.write_text(
+        "pad_contact.md",
         f"# The pad's chatter by contact setting (flat held-out curvature, "
-        f"{a.duration:g} s, {a.loop} loop)\n\n{markdown(rows)}\n"
+        f"{a.duration:g} s, {a.loop} loop)\n\n{markdown(rows)}\n",
     )
-    print(f"wrote {a.out}/pad_contact.json, pad_contact.md")
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -3,7 +3,10 @@
     python experiments/paper_wiping.py --out results/paper
 
 writes fig2_yz.png, fig3_panels.png, metrics.json, metrics.md, wiping.mp4 (if the machine
-can render), and, unless --no-ablations, the ablations and the curvature-family surfaces.
+can render), and, unless --no-ablations, the ablations and the curvature-family surfaces,
+each atomically, into a locked folder (run.json: the run and its provenance). The same
+command over its own finished run does nothing; a folder of another run is refused unless
+--force.
 """
 
 import os
@@ -12,7 +15,6 @@ os.environ.setdefault("MUJOCO_GL", "osmesa")  # offscreen video on machines with
 os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
 
 import argparse
-import json
 import pathlib
 import sys
 import time
@@ -24,7 +26,18 @@ import jax
 import numpy as np
 from tqdm import tqdm
 
-from vaufic_jax import controller, experiment, metrics, plots, render, report
+from vaufic_jax import (
+    budget,
+    cli,
+    controller,
+    experiment,
+    metrics,
+    outputs,
+    plots,
+    render,
+    report,
+    rollout,
+)  # fmt: skip
 from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.vision.modes import IN_LOOP_MODES
 
@@ -41,8 +54,26 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-ablations", action="store_true")
     ap.add_argument("--no-video", action="store_true")
+    cli.add_output_flags(ap)
     args = ap.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
+    try:
+        rollout.LoopConfig(duration_s=args.duration).validate()
+    except rollout.LoopConfigError as e:
+        ap.error(f"--duration: {e}")
+    est = budget.estimate(
+        n_envs=1, chunk_size=1, n_steps=round(args.duration * 1e3), record_every=10,
+        devices=(jax.devices()[0],),
+    )  # fmt: skip
+    budget.check(est, device=jax.devices()[0], what="the paper's experiment")
+    with cli.output_folder(args, __file__) as out:
+        if out.state == "done":
+            print(cli.done_message(out))
+            return
+        _run(args, out)
+        out.complete()
+
+
+def _run(args: argparse.Namespace, out_dir: outputs.OutDir) -> None:
     params = controller.make_params()
     paper = experiment.family_surfaces()["paper"]
 
@@ -66,13 +97,14 @@ def main() -> None:
     bar.close()
     wall = time.perf_counter() - t0
     main_m = metrics.trajectory_metrics(traj)
-    plots.plot_yz(traj, paper, args.out / "fig2_yz.png")
-    plots.plot_panels(traj, params, args.out / "fig3_panels.png")
+    plots.plot_yz(traj, paper, out_dir.file("fig2_yz.png"))
+    plots.plot_panels(traj, params, out_dir.file("fig3_panels.png"))
     out = {
         "machine": report.machine(),
         "command": "python experiments/paper_wiping.py " + " ".join(sys.argv[1:]),
         "vision": args.vision,
         "contact": args.contact,
+        "params": controller.params_to_json(params),  # the gains used (Table I)
         "wall_time_s": wall,
         "main": main_m,
         "paper": metrics.PAPER,
@@ -80,7 +112,10 @@ def main() -> None:
     if vstats is not None:
         out["vision_pipeline"] = vstats.summary()
     if not args.no_video:
-        why = render.render_video(cm, traj, args.out / "wiping.mp4")
+        with out_dir.target("wiping.mp4") as tmp:
+            why = render.render_video(cm, traj, tmp)
+            if why is not None:  # a renderer that gave up part-way: no half a video
+                tmp.unlink(missing_ok=True)
         out["video"] = "wiping.mp4" if why is None else f"skipped: {why}"
         print("video:", out["video"])
 
@@ -102,13 +137,14 @@ def main() -> None:
         for i, (name, surf) in enumerate(fam.items()):
             tr_i = jax.tree.map(lambda a, i=i: a[i], tb)
             out["surfaces"][name] = metrics.trajectory_metrics(tr_i)
-            plots.plot_yz(tr_i, surf, args.out / f"surface_{name}_yz.png", title=f"surface: {name}")
+            path = out_dir.file(f"surface_{name}_yz.png")
+            plots.plot_yz(tr_i, surf, path, title=f"surface: {name}")
 
-    (args.out / "metrics.json").write_text(json.dumps(out, indent=2))
-    (args.out / "metrics.md").write_text(report.metrics_markdown(out))
+    out_dir.write_json("metrics.json", out)
+    out_dir.write_text("metrics.md", report.metrics_markdown(out))
     print(report.metrics_markdown(out))
     print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

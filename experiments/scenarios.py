@@ -18,7 +18,7 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 import jax
 import numpy as np
 
-from vaufic_jax import metrics, plots, report, scenarios
+from vaufic_jax import cli, controller, metrics, outputs, plots, report, scenarios
 from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 
@@ -33,8 +33,18 @@ def main() -> None:
         "--scenario", action="append", choices=sorted(scenarios.SCENARIOS),
         help="repeatable; default: all",
     )  # fmt: skip
+    cli.add_output_flags(ap)
     args = ap.parse_args()
-    args.out.mkdir(parents=True, exist_ok=True)
+    with cli.output_folder(args, __file__) as out:
+        if out.state == "done":
+            print(cli.done_message(out))
+            return
+        _run(args, out)
+        out.complete()
+    print(f"wrote {args.out}")
+
+
+def _run(args: argparse.Namespace, out: outputs.OutDir) -> None:
     duration = 20.0 if args.duration is None else args.duration
     for name in args.scenario or list(scenarios.SCENARIOS):
         sc = scenarios.SCENARIOS[name]
@@ -46,13 +56,14 @@ def main() -> None:
         found = scenarios.mechanism_metrics(traj, params)
         title = f"{name} ({args.vision} vision)"
         plots.plot_scenario_panels(
-            traj, params, args.out / f"{name}_panels.png", found["realign_starts_s"], title
+            traj, params, out.file(f"{name}_panels.png"), found["realign_starts_s"], title
         )
-        plots.plot_yz(traj, sc.surface(), args.out / f"{name}_yz.png", title=title)
-        out = {
+        plots.plot_yz(traj, sc.surface(), out.file(f"{name}_yz.png"), title=title)
+        doc = {
             "command": "python experiments/scenarios.py " + " ".join(sys.argv[1:]),
             "machine": report.machine(),
             "scenario": name,
+            "params": controller.params_to_json(params),  # the scenario's gains
             "exercises": sc.exercises,
             "checks": sc.checks,
             "vision": args.vision,
@@ -61,10 +72,9 @@ def main() -> None:
             "mechanism": found,
             "metrics": metrics.trajectory_metrics(traj),
         }
-        (args.out / f"{name}.json").write_text(json.dumps(out, indent=2))
+        out.write_json(f"{name}.json", doc)
         print(name, json.dumps(found))
-    print(f"wrote {args.out}")
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

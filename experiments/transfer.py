@@ -13,7 +13,6 @@ improvement found under one contact model hold under the other? Writes DIR/rows_
 
 import argparse
 import dataclasses
-import json
 import pathlib
 import sys
 import time
@@ -23,7 +22,7 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 # isort: split
 from vaufic_jax.scenes import KINDS
 
-from vaufic_jax import ablation, batch, report, tuning
+from vaufic_jax import ablation, batch, budget, cli, outputs, report, tuning
 from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.vision.modes import IN_LOOP_MODES
 
@@ -41,13 +40,15 @@ def main() -> None:
     ap.add_argument("--kinds", default=",".join(KINDS), help="comma list of surface kinds")
     ap.add_argument("--n-boot", type=int, default=2000, help="bootstrap resamples")
     ap.add_argument("--no-progress", action="store_true")
+    cli.add_table1_for(ap)
+    cli.add_output_flags(ap)
     args = ap.parse_args()
     contacts = [c.strip() for c in args.contact.split(",") if c.strip()]
     bad = [c for c in contacts if c not in CONTACT_MODELS]
     if bad or not contacts:
         ap.error(f"unknown contact models {bad}; known: {sorted(CONTACT_MODELS)}")
     try:
-        tuned = tuning.load_params(args.params)
+        tuned = tuning.load_params(args.params, fill=args.table1_for)
         base = batch.BatchConfig(
             n=args.n, seed=args.seed, vision=args.vision, duration_s=args.duration,
             chunk_size=args.chunk,
@@ -59,14 +60,33 @@ def main() -> None:
     for c in contacts:
         configs[f"{c}/table1"] = dataclasses.replace(base, contact=c)
         configs[f"{c}/tuned"] = dataclasses.replace(base, contact=c, params=tuned)
-    args.out.mkdir(parents=True, exist_ok=True)
+    est = budget.total([batch.estimate(c, c.n) for c in configs.values()])
+    budget.check(est, device=base.resolved_devices()[0], what="this transfer study")
+    print(f"cost: {est.text()}")
+    with cli.output_folder(args, __file__) as out:
+        if out.state == "done":
+            print(cli.done_message(out))
+            return
+        _run(args, out, base, configs, contacts)
+        out.complete()
+
+
+def _run(
+    args: argparse.Namespace,
+    out: outputs.OutDir,
+    base: batch.BatchConfig,
+    configs: dict[str, batch.BatchConfig],
+    contacts: list[str],
+) -> None:
     t0 = time.perf_counter()
     results = ablation.run_variants(configs, progress=not args.no_progress)
     wall_s = time.perf_counter() - t0
     for name, rows in results.items():
-        batch.write_rows_csv(rows, args.out / f"rows_{name.replace('/', '_')}.csv")
+        with out.target(f"rows_{name.replace('/', '_')}.csv") as tmp:
+            batch.write_rows_csv(rows, tmp)
     mach = report.machine()
-    out = {"settings": base.to_json(), "params": str(args.params), "contacts": contacts,
+    doc = {"settings": base.to_json(), "params": str(args.params),
+           "tuned_params": configs[f"{contacts[0]}/tuned"].to_json()["params"], "contacts": contacts,
            "paired": {}, "success_rate": {}, "wall_s": wall_s, "machine": mach,
            "date": mach["date"],
            "command": "python experiments/transfer.py " + " ".join(sys.argv[1:])}  # fmt: skip
@@ -78,21 +98,21 @@ def main() -> None:
     for c in contacts:
         pair = {"table1": results[f"{c}/table1"], c: results[f"{c}/tuned"]}
         tables[c] = ablation.compare(pair, base="table1", n_boot=args.n_boot, seed=args.seed)
-        out["paired"][c] = ablation.to_json(tables[c])["all"][c]
-        out["success_rate"][c] = {
+        doc["paired"][c] = ablation.to_json(tables[c])["all"][c]
+        doc["success_rate"][c] = {
             g: sum(r["success"] for r in results[f"{c}/{g}"]) / args.n for g in ("table1", "tuned")
         }
     merged = {"all": {c: tables[c]["all"][c] for c in contacts}}
     md += [ablation.markdown(merged, difference="tuned - Table I"), "", "| contact | success Table I | success tuned |",
            "|---|---|---|"]  # fmt: skip
     for c in contacts:
-        s = out["success_rate"][c]
+        s = doc["success_rate"][c]
         md.append(f"| {c} | {s['table1']:.1%} | {s['tuned']:.1%} |")
-    (args.out / "transfer.json").write_text(json.dumps(out, indent=2))
-    (args.out / "transfer.md").write_text("\n".join(md) + "\n")
+    out.write_json("transfer.json", doc)
+    out.write_text("transfer.md", "\n".join(md) + "\n")
     print("\n".join(md))
     print(f"wall {wall_s:.0f} s; wrote {args.out}")
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

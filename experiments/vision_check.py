@@ -12,11 +12,11 @@ import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
 
 # isort: split
 import argparse
-import json
 import pathlib
 
 import numpy as np
 
+from vaufic_jax import cli, outputs
 from vaufic_jax import scenes as sc
 from vaufic_jax.vision import crosscheck as cc
 from vaufic_jax.vision.camera import CameraIntrinsics
@@ -32,8 +32,17 @@ def main() -> None:
     ap.add_argument("--resolutions", nargs="+", default=["212x120", "424x240"])
     ap.add_argument("--batch", type=int, default=64, help="frames vmapped in the JAX timing")
     ap.add_argument("--seed", type=int, default=0)
+    cli.add_output_flags(ap)
     args = ap.parse_args()
+    with cli.output_folder(args, __file__) as out:
+        if out.state == "done":
+            print(cli.done_message(out))
+            return
+        _run(args, out)
+        out.complete()
 
+
+def _run(args: argparse.Namespace, out: outputs.OutDir) -> None:
     rng = np.random.default_rng(args.seed)
     noise = DepthNoiseParams()
     scenes = {"paper": (sc.paper_surface(), None)}
@@ -89,8 +98,7 @@ def main() -> None:
         sc.paper_surface(), scenes["paper"][1][:10], low
     )
     report["machine"]["load_average_1_5_15_end"] = cc.machine()["load_average_1_5_15"]
-    args.out.mkdir(parents=True, exist_ok=True)
-    (args.out / "vision.json").write_text(json.dumps(report, indent=2))
+    out.write_json("vision.json", report)
 
     print(f"paper: {cc.PAPER_FPS:.0f} FPS, {cc.PAPER_LOOP_MS:.0f} ms loop")
     for res, r in report["resolutions"].items():
@@ -127,4 +135,4 @@ def main() -> None:
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

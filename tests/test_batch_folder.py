@@ -180,8 +180,8 @@ def _cli(*args, timeout=300):
 def _one_line_error(proc, *needles):
     assert proc.returncode == 2, proc.stderr[-2000:]
     err = proc.stderr.strip().splitlines()
-    assert "Traceback" not in proc.stderr, proc.stderr[-2000:]
-    assert all(n in err[-1] for n in needles), err[-1]
+    assert len(err) == 1, proc.stderr[-2000:]  # one line: no traceback, no usage block
+    assert all(n in err[0] for n in needles), err[0]
 
 
 def test_runaway_durations_are_refused_before_anything_is_made(tmp_path):

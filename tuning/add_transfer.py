@@ -19,7 +19,7 @@ import pathlib
 import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 
 # isort: split
-from vaufic_jax import controller, report, tuning
+from vaufic_jax import cli, controller, outputs, report, tuning
 from vaufic_jax.contact import CONTACT_MODELS
 
 
@@ -36,6 +36,7 @@ def main() -> None:
         default="",
         help="comma list: the MJX loop and the C reference loop, oracle vision",
     )
+    ap.add_argument("--debug", action="store_true", help="show the traceback of an error")
     a = ap.parse_args()
     contacts, reference = ([c for c in x.split(",") if c] for x in (a.contact, a.reference))
     bad = sorted(set(contacts + reference) - set(CONTACT_MODELS))
@@ -52,18 +53,28 @@ def main() -> None:
             ap.error(f"{path}: {e}")
         if not cfg.n_heldout:
             ap.error(f"{path}: the run has no held-out evaluation (n_heldout = 0)")
-    stamp = report.machine()  # where and when
+    stamp = {**report.machine(), **outputs.commit()}  # where, when and from which code
     for run, (s, cfg, tuned) in runs.items():
-        added = tuning.transfers(cfg, controller.make_params(), tuned, contacts, reference)
-        for name, entry in added.items():
-            s.setdefault("transfer", {})[name] = {**entry, "machine": stamp}
-            for k, g in entry["goals"].items():
-                if isinstance(g, dict) and g["met"] is not None:
-                    print(f"{run.name} {name} {k:26s} table1 {g['table1']:8.4g}  "
-                          f"tuned {g['tuned']:8.4g}")  # fmt: skip
-        (run / "summary.json").write_text(json.dumps(s, indent=1, default=float))
-        print(f"wrote {run}/summary.json: {', '.join(added)}", flush=True)
+        lock = outputs.FolderLock(run)  # no other writer of the run while it is updated
+        lock.acquire()
+        try:
+            _add(run, s, cfg, tuned, contacts, reference, stamp)
+        finally:
+            lock.release()
+
+
+def _add(run, s, cfg, tuned, contacts, reference, stamp) -> None:
+    """Add the transfers of one run to its summary.json (atomically)."""
+    added = tuning.transfers(cfg, controller.make_params(), tuned, contacts, reference)
+    for name, entry in added.items():
+        s.setdefault("transfer", {})[name] = {**entry, "machine": stamp}
+        for k, g in entry["goals"].items():
+            if isinstance(g, dict) and g["met"] is not None:
+                print(f"{run.name} {name} {k:26s} table1 {g['table1']:8.4g}  "
+                      f"tuned {g['tuned']:8.4g}")  # fmt: skip
+    outputs.write_atomic(run / "summary.json", json.dumps(s, indent=1, default=float))
+    print(f"wrote {run}/summary.json: {', '.join(added)}", flush=True)
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

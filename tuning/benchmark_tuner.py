@@ -56,7 +56,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vaufic_jax import controller, plots, report, tuning
+from vaufic_jax import cli, controller, outputs, plots, report, tuning
 from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.vision.modes import IN_LOOP_MODES
 
@@ -483,6 +483,7 @@ def main() -> None:
                     help='the tuned parameters of the cost runs, e.g. "C_m,alpha,xi,gamma" '
                     "(default: the tuner's)")  # fmt: skip
     ap.add_argument("--child", choices=COST_MODES, help=argparse.SUPPRESS)
+    cli.add_output_flags(ap)
     a = ap.parse_args()
     if a.child:
         print(json.dumps(child(a.child, a.cost_n, a.cost_duration, bool(a.cost_checkpoint),
@@ -490,24 +491,41 @@ def main() -> None:
         return
     if a.out is None:
         ap.error("--out is required")
-    a.out.mkdir(parents=True, exist_ok=True)
+    with cli.output_folder(a, __file__) as out_dir:
+        if out_dir.state == "done":
+            print(cli.done_message(out_dir))
+            return
+        a.resume = a.resume or out_dir.state == "resume"  # the same command continues
+        for name in _run_folders(a):  # --force clears a stopped call's runs too
+            out_dir.file(name)
+        _studies(a, out_dir)
+        out_dir.complete()
+
+
+def _run_folders(a: argparse.Namespace) -> list[str]:
+    """The tuning runs' folders in DIR (adam per estimator and seed, CMA-ES per seed)."""
+    names = [a.estimator, *(n for n in a.also_estimators.split(",") if n)]
+    adam = [f"adam_{n}_seed{s}" for n in names for s in range(a.seeds)]
+    return [*adam, *(f"cmaes_seed{s}" for s in range(a.seeds)), "tuner_vs_cmaes.png"]
+
+
+def _studies(a: argparse.Namespace, out_dir: outputs.OutDir) -> None:
     if not a.cost_only:
         out = tuner_vs_cmaes(a)
-        (a.out / "tuner_vs_cmaes.json").write_text(json.dumps(out, indent=1))
+        out_dir.write_json("tuner_vs_cmaes.json", out)
         best = {m: min(min(r["best"]) for r in rs) for m, rs in out["runs"].items()}
         print(f"Table I {out['table1_loss']:.4g}, adam best {best['adam']:.4g}, CMA-ES best "
               f"{best['cmaes']:.4g}; rollouts to reach CMA-ES's final "
               f"{out['cmaes_final_best_mean']:.4g}: {out['rollouts_to_reach_cmaes_final']}")  # fmt: skip
     if a.gradient_quality:
-        gq = gradient_quality(a)
-        (a.out / "gradient_quality.json").write_text(json.dumps(gq, indent=1))
+        out_dir.write_json("gradient_quality.json", gradient_quality(a))
     if a.measure_cost or (a.cost_only and not a.gradient_quality):
         cost = measure_cost(
             a.cost_n, a.cost_duration, a.cost_extra, a.contact, a.env_batch, a.cost_names
         )
-        (a.out / "cost.json").write_text(json.dumps(cost, indent=1))
+        out_dir.write_json("cost.json", cost)
         print(json.dumps({k: v for k, v in cost.items() if k != "runs"}, indent=1))
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -27,7 +27,7 @@ import json
 import math
 import pathlib
 
-from vaufic_jax import plots
+from vaufic_jax import cli, plots
 from vaufic_jax.tuning import LossConfig
 from vaufic_jax.tuning.heldout import GOALS, NO_LOWER, goals, paired
 
@@ -150,6 +150,7 @@ def main() -> None:
     ap.add_argument("--out", type=pathlib.Path, required=True)
     ap.add_argument("--baseline", type=pathlib.Path, metavar="DIR",
                     help="measure every run against this run's Table I")  # fmt: skip
+    cli.add_output_flags(ap)
     a = ap.parse_args()
     runs = {}
     for item in a.runs:
@@ -166,12 +167,14 @@ def main() -> None:
     result = front(runs)
     if a.baseline:
         result["baseline"] = str(a.baseline)
-    a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "front.json").write_text(json.dumps(result, indent=1))
-    plots.plot_front(result, [LABELS[k] for k in (*GOALS, *NO_LOWER)], a.out / "front.png")
+    with cli.output_folder(a, __file__) as out:
+        out.reopen()  # made from the runs' files, which change: always written anew
+        out.write_json("front.json", result)
+        plots.plot_front(result, [LABELS[k] for k in (*GOALS, *NO_LOWER)], out.file("front.png"))
+        out.complete()
     print(markdown(result))
     print(f"\nwrote {a.out}/front.json, front.png")
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -215,6 +215,7 @@ def main() -> None:
         if out.state != "new":
             print(f"resuming {a.out} from its checkpoint (same settings)")
             out.reopen()
+        out.progress(checkpoint="written after every step", steps=cfg.steps)
         print(f"cost: {est.text()}")
         _run(cfg, a, out)
 

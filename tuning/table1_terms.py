@@ -13,7 +13,6 @@ evaluation's, `--train-exact`).
 """
 
 import argparse
-import json
 import pathlib
 import time
 
@@ -23,7 +22,7 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 import jax
 import numpy as np
 
-from vaufic_jax import controller, report, rollout, tuning
+from vaufic_jax import cli, controller, report, rollout, tuning
 from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.controller import ControllerOptions, Smoothing
 from vaufic_jax.tuning.loss import make_loss_fn
@@ -36,6 +35,7 @@ def main() -> None:
     ap.add_argument("--duration", type=float, default=20.0)
     ap.add_argument("--contact", default="smooth", choices=sorted(CONTACT_MODELS))
     ap.add_argument("--n", type=int, default=tuning.TunerConfig().n_train, help="curvatures")
+    cli.add_output_flags(ap)
     a = ap.parse_args()
     cfg = tuning.TunerConfig()
     scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, a.n, stratify=cfg.stratify)
@@ -61,9 +61,10 @@ def main() -> None:
         terms = {k: np.asarray(v).tolist() for k, v in info["terms"].items()}
         out[name] = terms
         print(name, {k: round(float(np.mean(v)), 3) for k, v in terms.items()}, flush=True)
-    a.out.mkdir(parents=True, exist_ok=True)
-    (a.out / "table1_terms.json").write_text(json.dumps(out, indent=1))
+    with cli.output_folder(a, __file__) as folder:
+        folder.write_json("table1_terms.json", out)
+        folder.complete()
 
 
 if __name__ == "__main__":
-    main()
+    cli.run(main)

@@ -98,6 +98,17 @@ def estimate(
     return Estimate(steps, computed - n_envs, int(traj), steps / rate, plat)
 
 
+def total(estimates: list[Estimate]) -> Estimate:
+    """The cost of several runs one after the other (memory: the largest of them)."""
+    return Estimate(
+        env_steps=sum(e.env_steps for e in estimates),
+        n_padded=sum(e.n_padded for e in estimates),
+        device_bytes=max((e.device_bytes for e in estimates), default=0),
+        seconds=sum(e.seconds for e in estimates),
+        platform=estimates[0].platform if estimates else "cpu",
+    )
+
+
 def available_bytes(device: jax.Device) -> int | None:
     """Memory a run may use: the host's MemAvailable on a CPU, the device's free bytes on a
     GPU (None where neither can be read)."""

@@ -25,6 +25,7 @@ from __future__ import annotations
 import argparse
 import pathlib
 import sys
+import warnings
 from collections.abc import Callable
 from typing import Any
 
@@ -35,7 +36,13 @@ NOT_RESULTS = ("out", "force", "debug", "no_progress", "jax_cache")
 
 
 def add_output_flags(ap: argparse.ArgumentParser) -> None:
-    """--force (replace what --out holds) and --debug (tracebacks for errors)."""
+    """--force (replace what --out holds) and --debug (tracebacks for errors); the parser's
+    own errors become one line too (no usage block: --help has it)."""
+
+    def error(message: str) -> None:
+        ap.exit(2, f"{ap.prog}: error: {one_line(message)} (--help lists the flags)\n")
+
+    ap.error = error
     ap.add_argument(
         "--force",
         action="store_true",
@@ -92,8 +99,19 @@ def done_message(out) -> str:
 
 def run(main: Callable[[], None], argv: list[str] | None = None) -> None:
     """Call main(); turn domain errors into one line and exit code 2, Ctrl-C into 130."""
+    from vaufic_jax.outputs import StaleLockWarning
+
     argv = sys.argv[1:] if argv is None else argv
     debug = "--debug" in argv
+    default_show = warnings.showwarning
+
+    def show(message, category, filename, lineno, file=None, line=None):
+        if issubclass(category, StaleLockWarning) and not debug:  # a report, not a bug
+            print(f"warning: {one_line(message)}", file=sys.stderr)
+        else:
+            default_show(message, category, filename, lineno, file, line)
+
+    warnings.showwarning = show
     try:
         main()
     except KeyboardInterrupt:
@@ -107,6 +125,6 @@ def run(main: Callable[[], None], argv: list[str] | None = None) -> None:
         sys.exit(2)
 
 
-def one_line(e: BaseException) -> str:
+def one_line(e: BaseException | str) -> str:
     """The message of `e` on one line."""
     return " ".join(str(e).split()) or type(e).__name__

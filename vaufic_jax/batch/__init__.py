@@ -21,7 +21,7 @@ from .config import (
     round_chunk,
 )
 from .environments import SETUP_REASONS, EnvBatch, envs_from_surfaces, make_envs
-from .folder import FolderResult, evaluate_to, run_identity
+from .folder import FolderResult, estimate, evaluate_to, run_identity
 from .reporting import (
     metric_columns,
     passivity_summary,
@@ -44,6 +44,7 @@ __all__ = [
     "StartJitter",
     "SuccessCriteria",
     "envs_from_surfaces",
+    "estimate",
     "evaluate",
     "evaluate_envs",
     "evaluate_to",

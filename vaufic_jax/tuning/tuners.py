@@ -74,10 +74,4 @@ def estimate(cfg: TunerConfig) -> budget.Estimate:
         n_envs=max(cfg.n_heldout, 1), chunk_size=min(cfg.env_batch, max(cfg.n_heldout, 1)),
         n_steps=eval_steps, record_every=record_every, devices=devices, passes=2.0,
     )  # fmt: skip
-    return budget.Estimate(
-        env_steps=train.env_steps + (held.env_steps if cfg.n_heldout else 0),
-        n_padded=0,
-        device_bytes=max(train.device_bytes, held.device_bytes),
-        seconds=train.seconds + (held.seconds if cfg.n_heldout else 0.0),
-        platform=train.platform,
-    )
+    return budget.total([train, held] if cfg.n_heldout else [train])
