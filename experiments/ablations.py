@@ -77,12 +77,9 @@ def main() -> None:
         est = budget.total([batch.estimate(c, c.n) for c in variants])
         budget.check(est, device=config.resolved_devices()[0], what="this ablation study")
         print(f"cost of the sampled curvatures: {est.text()}")
-    with cli.output_folder(args, __file__) as out:
-        if out.state == "done":
-            print(cli.done_message(out))
-            return
-        _run(args, out, config, names, scenario_names, study)
-        out.complete()
+    cli.write_results(
+        args, __file__, lambda out: _run(args, out, config, names, scenario_names, study)
+    )
 
 
 def _run(

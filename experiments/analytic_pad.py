@@ -95,12 +95,8 @@ def main() -> None:
     ap.add_argument("--out", type=pathlib.Path, required=True)
     cli.add_output_flags(ap)
     a = ap.parse_args()
-    with cli.output_folder(a, __file__) as out:
-        if out.state == "done":
-            print(cli.done_message(out))
-            return
-        _measure_all(out)
-        out.complete()
+    if not cli.write_results(a, __file__, _measure_all):
+        return
     print(f"wrote {a.out}/analytic_pad.json, analytic_pad.md")
 
 

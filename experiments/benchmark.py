@@ -535,12 +535,7 @@ def main() -> None:
     for c in contacts:
         contact_model(c)  # raises ContactConfigError before any measurement
 
-    with cli.output_folder(args, __file__) as out_dir:
-        if out_dir.state == "done":
-            print(cli.done_message(out_dir))
-            return
-        _measure(args, contacts, out_dir)
-        out_dir.complete()
+    cli.write_results(args, __file__, lambda out_dir: _measure(args, contacts, out_dir))
 
 
 def _measure(args: argparse.Namespace, contacts: list[str], out_dir: outputs.OutDir) -> None:

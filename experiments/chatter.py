@@ -223,12 +223,10 @@ def main() -> None:
             ap.error(f"none of --kinds {args.kinds} among the held-out kinds {kinds}")
         scenes, keys = jax.tree.map(lambda a: a[np.asarray(keep)], (scenes, keys))
         kinds = tuple(kinds[i] for i in keep)
-    with cli.output_folder(args, __file__) as out:
-        if out.state == "done":
-            print(cli.done_message(out))
-            return
-        _run(args, out, cands, config, scenes, keys, kinds)
-        out.complete()
+    if not cli.write_results(
+        args, __file__, lambda out: _run(args, out, cands, config, scenes, keys, kinds)
+    ):
+        return
     print((args.out / "chatter.md").read_text())
 
 

@@ -95,13 +95,13 @@ def main() -> None:
         ap.error(f"--out {args.out} holds the runs {', '.join(inside)}, but may hold this "
                  "script's outputs only (--force would remove them): choose another --out")  # fmt: skip
     rows = load(args.runs)
-    with cli.output_folder(args, __file__) as out:
-        if out.state == "done":
-            print(cli.done_message(out))
-            return
+
+    def write(out: outputs.OutDir) -> None:
         write_md(out.file("speed.md"), rows)
         plot(out.file("speed.png"), rows)
-        out.complete()
+
+    if not cli.write_results(args, __file__, write):
+        return
     print((args.out / "speed.md").read_text())
 
 

@@ -110,12 +110,8 @@ def main() -> None:
     cli.add_output_flags(ap)
     a = ap.parse_args()
     params = candidates(argparse.Namespace(gains=a.gains, vary=[]))
-    with cli.output_folder(a, __file__) as out:
-        if out.state == "done":
-            print(cli.done_message(out))
-            return
-        _run(a, out, params)
-        out.complete()
+    if not cli.write_results(a, __file__, lambda out: _run(a, out, params)):
+        return
     print(f"wrote {a.out}/pad_contact.json, pad_contact.md")
 
 

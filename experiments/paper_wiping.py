@@ -65,12 +65,7 @@ def main() -> None:
         devices=(jax.devices()[0],),
     )  # fmt: skip
     budget.check(est, device=jax.devices()[0], what="the paper's experiment")
-    with cli.output_folder(args, __file__) as out:
-        if out.state == "done":
-            print(cli.done_message(out))
-            return
-        _run(args, out)
-        out.complete()
+    cli.write_results(args, __file__, lambda out: _run(args, out))
 
 
 def _run(args: argparse.Namespace, out_dir: outputs.OutDir) -> None:

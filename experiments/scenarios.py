@@ -35,12 +35,8 @@ def main() -> None:
     )  # fmt: skip
     cli.add_output_flags(ap)
     args = ap.parse_args()
-    with cli.output_folder(args, __file__) as out:
-        if out.state == "done":
-            print(cli.done_message(out))
-            return
-        _run(args, out)
-        out.complete()
+    if not cli.write_results(args, __file__, lambda out: _run(args, out)):
+        return
     print(f"wrote {args.out}")
 
 

@@ -63,12 +63,7 @@ def main() -> None:
     est = budget.total([batch.estimate(c, c.n) for c in configs.values()])
     budget.check(est, device=base.resolved_devices()[0], what="this transfer study")
     print(f"cost: {est.text()}")
-    with cli.output_folder(args, __file__) as out:
-        if out.state == "done":
-            print(cli.done_message(out))
-            return
-        _run(args, out, base, configs, contacts)
-        out.complete()
+    cli.write_results(args, __file__, lambda out: _run(args, out, base, configs, contacts))
 
 
 def _run(

@@ -34,12 +34,7 @@ def main() -> None:
     ap.add_argument("--seed", type=int, default=0)
     cli.add_output_flags(ap)
     args = ap.parse_args()
-    with cli.output_folder(args, __file__) as out:
-        if out.state == "done":
-            print(cli.done_message(out))
-            return
-        _run(args, out)
-        out.complete()
+    cli.write_results(args, __file__, lambda out: _run(args, out))
 
 
 def _run(args: argparse.Namespace, out: outputs.OutDir) -> None:

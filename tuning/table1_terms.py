@@ -37,6 +37,13 @@ def main() -> None:
     ap.add_argument("--n", type=int, default=tuning.TunerConfig().n_train, help="curvatures")
     cli.add_output_flags(ap)
     a = ap.parse_args()
+    cli.write_results(
+        a, __file__, lambda folder: folder.write_json("table1_terms.json", table1_terms(a))
+    )
+
+
+def table1_terms(a: argparse.Namespace) -> dict:
+    """Table I's loss terms on the training curvatures under the three loops."""
     cfg = tuning.TunerConfig()
     scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, a.n, stratify=cfg.stratify)
     base = controller.make_params()
@@ -61,9 +68,7 @@ def main() -> None:
         terms = {k: np.asarray(v).tolist() for k, v in info["terms"].items()}
         out[name] = terms
         print(name, {k: round(float(np.mean(v)), 3) for k, v in terms.items()}, flush=True)
-    with cli.output_folder(a, __file__) as folder:
-        folder.write_json("table1_terms.json", out)
-        folder.complete()
+    return out
 
 
 if __name__ == "__main__":

@@ -4,11 +4,8 @@
         ap = argparse.ArgumentParser(...)
         cli.add_output_flags(ap)
         args = ap.parse_args()
-        with cli.output_folder(args, __file__) as out:
-            if out.state == "done":
-                return print(cli.done_message(out))
-            out.write_json("result.json", ...)  # atomic, with provenance
-            out.complete()
+        cli.write_results(args, __file__, lambda out: out.write_json("result.json", ...))
+        # (atomic, with provenance; a folder that holds this run, finished, is left as it is)
 
     if __name__ == "__main__":
         cli.run(main)
@@ -89,6 +86,20 @@ def output_folder(args: argparse.Namespace, script: str, out: str = "out"):
     return outputs.OutDir(
         getattr(args, out), run=run_identity(script, args), force=getattr(args, "force", False)
     )
+
+
+def write_results(
+    args: argparse.Namespace, script: str, work: Callable[[Any], None], out: str = "out"
+) -> bool:
+    """work(folder) inside `output_folder`, then mark the run complete; when the folder
+    already holds this run, finished, say so and skip it. Returns whether work ran."""
+    with output_folder(args, script, out) as folder:
+        if folder.state == "done":
+            print(done_message(folder))
+            return False
+        work(folder)
+        folder.complete()
+    return True
 
 
 def done_message(out) -> str:
