@@ -158,3 +158,39 @@ def test_provenance_names_the_commit_of_this_checkout():
     if (pathlib.Path(__file__).resolve().parents[1] / ".git").exists():
         assert len(p["commit"]) == 40 and isinstance(p["dirty"], bool)
     assert time.strptime(p["date"], "%Y-%m-%d %H:%M UTC")
+
+
+def test_force_removes_only_this_runs_files_and_a_killed_writers_leftovers(tmp_path):
+    folder = tmp_path / "out"
+    with outputs.OutDir(folder, run=RUN) as out:  # a run stopped before writing anything
+        pass
+    (folder / "notes.txt").write_text("mine")
+    (tmp_path / "notes.txt").write_text("outside")
+    (folder / ".dist_force_mae.tmp-4242.png").write_bytes(b"half")  # a SIGKILLed writer's
+    manifest = json.loads((folder / outputs.MANIFEST).read_text())
+    manifest["outputs"] = ["../notes.txt", "/etc", ".."]  # names outside the folder: ignored
+    (folder / outputs.MANIFEST).write_text(json.dumps(manifest))
+    with outputs.OutDir(folder, run={**RUN, "n": 48}, force=True) as out:
+        assert out.state == "new"
+    assert sorted(p.name for p in folder.iterdir()) == ["notes.txt", outputs.MANIFEST]
+    assert (tmp_path / "notes.txt").read_text() == "outside"  # "../notes.txt" not followed
+
+
+def test_force_replaces_a_folder_whose_manifest_is_unreadable(tmp_path):
+    folder = tmp_path / "out"
+    folder.mkdir()
+    (folder / outputs.MANIFEST).write_text('{"run": ')  # truncated
+    (folder / "rows.csv").write_text("x")
+    with pytest.raises(outputs.OutDirError, match=r"run manifest .* is unreadable"):
+        with outputs.OutDir(folder, run=RUN):
+            pass
+    with outputs.OutDir(folder, run=RUN, force=True) as out:
+        assert out.state == "new"
+    assert not (folder / "rows.csv").exists()  # nothing said whose it was: cleared whole
+
+
+def test_a_folder_that_cannot_be_made_is_a_clear_error(tmp_path):
+    (tmp_path / "file").write_text("x")
+    with pytest.raises(outputs.OutDirError, match=r"cannot use .* as a result folder"):
+        with outputs.OutDir(tmp_path / "file" / "sub", run=RUN):
+            pass

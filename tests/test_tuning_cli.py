@@ -175,3 +175,17 @@ def test_a_checkpoint_is_both_files_or_neither(tmp_path, monkeypatch):
     checkpoint.save_checkpoint(ckpt, cfg, 3, {"C_m": jnp.asarray(0.3)}, state, [], base)
     assert checkpoint.load_checkpoint(ckpt, cfg, state)[0] == 3
     assert sorted(p.name for p in tmp_path.iterdir()) == ["checkpoint"]
+
+
+def test_force_and_resume_together_are_refused_before_anything_is_removed(tmp_path, run):
+    out = tmp_path / "run"
+    assert run("--out", str(out), *BASE)[0] == 0
+    code, _, err = run("--out", str(out), *BASE, "--force", "--resume")
+    assert code == 2 and "give one of them" in err
+    assert checkpoint.find_checkpoint(out / "checkpoint") is not None  # still there
+    checkpoint_dir = out / "checkpoint"
+    for f in checkpoint_dir.iterdir():
+        f.unlink()
+    checkpoint_dir.rmdir()  # a manifest of this run, but no checkpoint: --resume insists
+    code, _, err = run("--out", str(out), *BASE, "--resume")
+    assert code == 2 and "holds no checkpoint to continue" in err

@@ -37,6 +37,7 @@ def main() -> None:
         help="comma list: the MJX loop and the C reference loop, oracle vision",
     )
     ap.add_argument("--debug", action="store_true", help="show the traceback of an error")
+    cli.one_line_errors(ap)
     a = ap.parse_args()
     contacts, reference = ([c for c in x.split(",") if c] for x in (a.contact, a.reference))
     bad = sorted(set(contacts + reference) - set(CONTACT_MODELS))
@@ -64,7 +65,9 @@ def main() -> None:
 
 
 def _add(run, s, cfg, tuned, contacts, reference, stamp) -> None:
-    """Add the transfers of one run to its summary.json (atomically)."""
+    """Add the transfers of one run to its summary.json (read again under the lock, so no
+    other writer's update is lost; written atomically)."""
+    s = json.loads((run / "summary.json").read_text())
     added = tuning.transfers(cfg, controller.make_params(), tuned, contacts, reference)
     for name, entry in added.items():
         s.setdefault("transfer", {})[name] = {**entry, "machine": stamp}

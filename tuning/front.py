@@ -23,11 +23,10 @@ and the transfers compared.
 import argparse
 import copy
 import dataclasses
-import json
 import math
 import pathlib
 
-from vaufic_jax import cli, plots
+from vaufic_jax import cli, outputs, plots
 from vaufic_jax.tuning import LossConfig
 from vaufic_jax.tuning.heldout import GOALS, NO_LOWER, goals, paired
 
@@ -141,7 +140,7 @@ def markdown(result: dict) -> str:
 
 
 def _load(folder: str | pathlib.Path) -> dict:
-    return json.loads((pathlib.Path(folder) / "summary.json").read_text())
+    return outputs.read_json(pathlib.Path(folder) / "summary.json", "run summary")
 
 
 def main() -> None:

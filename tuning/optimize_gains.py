@@ -34,7 +34,7 @@ import pathlib
 import sys
 import time
 
-import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
+import vaufic_jax
 
 # isort: split
 import jax
@@ -159,10 +159,15 @@ def parse_config(argv=None) -> tuple[tuning.TunerConfig, argparse.Namespace]:
     if "--quick" in (sys.argv[1:] if argv is None else argv):
         ap.set_defaults(**QUICK)  # explicit flags still win
     a = ap.parse_args(argv)
+    if a.force and a.resume:
+        ap.error("--force starts over and --resume continues: give one of them")
     loss = tuning.LossConfig() if a.absolute else tuning.LossConfig.relative_preset()
-    if a.loss_config:
-        loss = tuning.LossConfig.from_dict(json.loads(a.loss_config.read_text()))
-    loss = loss.with_overrides(a.weights)
+    try:
+        if a.loss_config:
+            loss = tuning.LossConfig.from_dict(outputs.read_json(a.loss_config, "--loss-config"))
+        loss = loss.with_overrides(a.weights)
+    except (vaufic_jax.Error, TypeError, ValueError) as e:
+        ap.error(f"--loss-config / --weights: {e}")
     names = tuning.DEFAULT_NAMES + (() if a.no_force_gains else tuning.FORCE_NAMES)
     names += tuning.DAMPING_NAMES if a.tune_damping else ()
     est = tuning.EstimatorConfig(
@@ -210,7 +215,7 @@ def main() -> None:
     with outputs.OutDir(a.out, run=run_identity(cfg), force=a.force, adopt=_adopt) as out:
         for name in ("checkpoint", "checkpoint.new", "checkpoint.old"):
             out.file(name)
-        if out.state == "new" and a.resume:
+        if a.resume and checkpoint.find_checkpoint(a.out / "checkpoint") is None:
             raise tuning.TuningError(f"--resume: {a.out} holds no checkpoint to continue")
         if out.state != "new":
             print(f"resuming {a.out} from its checkpoint (same settings)")

@@ -149,6 +149,7 @@ def check(
     if est.seconds > max_hours * 3600:
         raise BudgetError(
             f"{what} would run too long: {est.text()}, over the {max_hours:g} h allowed. "
-            "Shorten --duration or --n, or raise --max-hours"
+            "Shorten --duration or --n, or allow more time (--max-hours, where the script "
+            "has it)"
         )
     return est

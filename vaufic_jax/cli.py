@@ -29,17 +29,22 @@ from typing import Any
 from vaufic_jax.errors import Error
 
 # Flags that change how a run is shown or where it goes, not its results.
-NOT_RESULTS = ("out", "force", "debug", "no_progress", "jax_cache")
+NOT_RESULTS = ("out", "force", "debug", "no_progress", "jax_cache", "resume", "max_hours")
 
 
-def add_output_flags(ap: argparse.ArgumentParser) -> None:
-    """--force (replace what --out holds) and --debug (tracebacks for errors); the parser's
-    own errors become one line too (no usage block: --help has it)."""
+def one_line_errors(ap: argparse.ArgumentParser) -> None:
+    """The parser's own errors as one line (no usage block: --help has it)."""
 
     def error(message: str) -> None:
         ap.exit(2, f"{ap.prog}: error: {one_line(message)} (--help lists the flags)\n")
 
     ap.error = error
+
+
+def add_output_flags(ap: argparse.ArgumentParser) -> None:
+    """--force (replace what --out holds) and --debug (tracebacks for errors); the parser's
+    own errors become one line too (`one_line_errors`)."""
+    one_line_errors(ap)
     ap.add_argument(
         "--force",
         action="store_true",

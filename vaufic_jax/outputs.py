@@ -51,6 +51,9 @@ from vaufic_jax.errors import Error
 
 MANIFEST = "run.json"
 LOCK = ".lock"
+# What counts as code in `code_version`'s diff (not the tracked results a run rewrites).
+CODE_FILES = ("*.py", "*.xml", "*.toml", "*.sh")
+_TMP = ".tmp-"  # the infix of `atomic_target`'s temporary names
 _ROOT = pathlib.Path(__file__).resolve().parents[1]
 
 
@@ -81,15 +84,25 @@ def atomic_target(path: str | os.PathLike) -> Iterator[pathlib.Path]:
     that gave up) leaves `path` as it was. The temporary name keeps the suffix, so writers
     that pick a format by it (matplotlib, numpy, imageio) still work."""
     path = pathlib.Path(path)
-    tmp = path.with_name(f".{path.stem}.tmp-{os.getpid()}{path.suffix}")
+    tmp = path.with_name(f".{path.stem}{_TMP}{os.getpid()}{path.suffix}")
     try:
         yield tmp
         if tmp.exists():
             with open(tmp, "rb") as f:
                 os.fsync(f.fileno())
             os.replace(tmp, path)
+            fsync_dir(path.parent)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def fsync_dir(folder: pathlib.Path) -> None:
+    """Make a rename in `folder` durable (its directory entry on disk)."""
+    fd = os.open(folder, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
 
 
 def write_atomic(path: str | os.PathLike, data: str | bytes) -> pathlib.Path:
@@ -158,7 +171,7 @@ def code_version() -> dict[str, Any]:
     """The code a result depends on: the commit and, where tracked files differ from it,
     the sha1 of their diff (two runs with the same uncommitted edits ran the same code)."""
     c = commit()
-    diff = _git("diff", "HEAD") if c["dirty"] else None
+    diff = _git("diff", "HEAD", "--", *CODE_FILES) if c["dirty"] else None
     return {
         "commit": c["commit"],
         "diff_sha1": hashlib.sha1(diff.encode()).hexdigest() if diff else None,
@@ -316,6 +329,11 @@ class FolderLock:
 # The folder
 
 
+def _plain_name(name: str) -> bool:
+    """A name directly inside the folder (a manifest's outputs never reach outside it)."""
+    return name not in ("", ".", "..") and "/" not in name and "\\" not in name
+
+
 class OutDir:
     """A result folder owned by one run for the duration of a `with` block (module doc).
 
@@ -347,8 +365,14 @@ class OutDir:
     def __enter__(self) -> OutDir:
         if self.path.exists() and not self.path.is_dir():
             raise OutDirConflictError(f"{self.path} is a file, not a folder: choose another --out")
-        self.path.mkdir(parents=True, exist_ok=True)
-        self._lock.acquire()
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+            self._lock.acquire()
+        except OSError as e:  # not writable, no flock on this filesystem, ...
+            raise OutDirError(
+                f"cannot use {self.path} as a result folder ({type(e).__name__}: {e}): choose "
+                "another --out"
+            ) from e
         try:
             self._open()
         except BaseException:
@@ -357,7 +381,12 @@ class OutDir:
         return self
 
     def _open(self) -> None:
-        prior = self._read_prior()
+        try:
+            prior = self._read_prior()
+        except Error:
+            if not self.force:
+                raise
+            prior = None  # unreadable: --force replaces the folder whole
         others = [p for p in self.path.iterdir() if p.name not in (LOCK, MANIFEST)]
         if prior is None and not others:
             self.state = "new"
@@ -401,16 +430,19 @@ class OutDir:
             return doc
         if self._adopt is not None:
             run = self._adopt(self.path)
-            if run is not None:
-                return {"run": run, "status": "partial", "outputs": [], "progress": {}}
+            if run is not None:  # (no outputs list: --force clears such a folder whole)
+                return {"run": run, "status": "partial", "progress": {}}
         return None
 
     def _clear(self, prior: dict[str, Any] | None) -> None:
-        """Remove an earlier run's outputs (those its manifest names, or every file of a
-        folder without one), before this run writes anything."""
-        names = set((prior or {}).get("outputs", [])) | {MANIFEST}
-        if prior is None or not prior.get("outputs"):
-            names |= {p.name for p in self.path.iterdir()}
+        """Remove an earlier run's outputs before this run writes anything: those its
+        manifest names and any temporary file a killed writer left; every entry of a folder
+        without a readable manifest (nothing says which files are whose)."""
+        if prior is None or "outputs" not in prior:
+            names = {p.name for p in self.path.iterdir()}
+        else:
+            names = {n for n in prior["outputs"] if isinstance(n, str) and _plain_name(n)}
+            names |= {MANIFEST} | {p.name for p in self.path.iterdir() if _TMP in p.name}
         for name in names - {LOCK}:
             p = self.path / name
             if p.is_dir() and not p.is_symlink():

@@ -17,10 +17,14 @@ When every chunk is in, rows.csv, summary.json, summary.md and dist_*.png are wr
 from __future__ import annotations
 
 import dataclasses
+import os
 import pathlib
 import shutil
 from typing import Any
 
+import jax
+import jaxlib
+import mujoco
 import numpy as np
 
 from vaufic_jax import budget, outputs
@@ -43,8 +47,9 @@ class FolderResult:
 
 def run_identity(config: BatchConfig, indices: np.ndarray | None) -> dict[str, Any]:
     """What a batch run's rows depend on: its settings (the gains' values, the chunk size
-    and the devices included: another program rounds differently), its indices and the code
-    (`outputs.code_version`). pipeline_depth changes only the overlap, not a row."""
+    and the devices included: another program rounds differently), its indices, the code
+    (`outputs.code_version`) and the platform (device model, jax, jaxlib, mujoco, XLA flags).
+    pipeline_depth changes only the overlap, not a row."""
     settings = config.to_json()
     settings.pop("pipeline_depth")
     return {
@@ -52,7 +57,13 @@ def run_identity(config: BatchConfig, indices: np.ndarray | None) -> dict[str, A
         "settings": settings,
         "indices": None if indices is None else np.asarray(indices).tolist(),
         "code": outputs.code_version(),
-    }
+        # Another device model, library or XLA flag is another program (other rounding).
+        "platform": {
+            "device_kinds": sorted({d.device_kind for d in config.resolved_devices()}),
+            "jax": jax.__version__, "jaxlib": jaxlib.__version__, "mujoco": mujoco.__version__,
+            "xla_flags": os.environ.get("XLA_FLAGS", ""),
+        },
+    }  # fmt: skip
 
 
 def plan_chunks(config: BatchConfig, idx: np.ndarray) -> list[np.ndarray]:
@@ -121,6 +132,7 @@ def evaluate_to(
     budget.check(estimate(config, len(idx)), device=device, max_hours=max_hours)
     with outputs.OutDir(out_dir, run=run_identity(config, indices), force=force) as out:
         if out.state == "done":
+            shutil.rmtree(out.path / CHUNKS, ignore_errors=True)  # a kill before they went
             summary = outputs.read_json(out.path / "summary.json", "summary")
             return FolderResult(None, summary, "done")
         done = _load_chunks(out, chunks) if out.state == "resume" else {}
@@ -157,8 +169,9 @@ def evaluate_to(
             reporting.write_rows_csv(rows, tmp)
         out.write_json("summary.json", summary)
         out.write_text("summary.md", reporting.per_kind_table(summary) + "\n")
-        for path in reporting.plot_distributions(rows, out.path):
-            out.file(path.name)
+        for name in reporting.DIST_FILES:  # named before they are written
+            out.file(name)
+        reporting.plot_distributions(rows, out.path)
         out.complete(n_written=len(rows))
         shutil.rmtree(out.path / CHUNKS, ignore_errors=True)
         return FolderResult(rows, summary, "resumed" if n_done else "new", est)

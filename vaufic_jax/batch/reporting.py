@@ -315,6 +315,10 @@ DIST_PLOTS = {
 }
 
 
+# The files `plot_distributions` writes.
+DIST_FILES = (*(f"dist_{name}.png" for name in DIST_PLOTS), "dist_success_by_kind.png")
+
+
 def plot_distributions(rows: list[dict[str, Any]], out_dir: pathlib.Path) -> list[pathlib.Path]:
     """dist_*.png: histograms of force MAE, motion MAE (x, y, z), alignment error, contact
     loss and the tanks' lowest margins over the envs that ran and did not fail, and the

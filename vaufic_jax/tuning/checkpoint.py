@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vaufic_jax.controller import ControllerParams
-from vaufic_jax.outputs import diff_fields
+from vaufic_jax.outputs import diff_fields, fsync_dir
 from vaufic_jax.tuning.config import TunerConfig
 from vaufic_jax.tuning.params import Theta, TuningError, params_json, to_params
 
@@ -77,6 +77,7 @@ def save_checkpoint(
         shutil.rmtree(old, ignore_errors=True)
         os.replace(ckpt_dir, old)
     os.replace(new, ckpt_dir)
+    fsync_dir(ckpt_dir.parent)
     shutil.rmtree(old, ignore_errors=True)
 
 
