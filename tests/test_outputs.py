@@ -168,12 +168,13 @@ def test_force_removes_only_this_runs_files_and_a_killed_writers_leftovers(tmp_p
     (tmp_path / "notes.txt").write_text("outside")
     (folder / ".dist_force_mae.tmp-4242.png").write_bytes(b"half")  # a SIGKILLed writer's
     manifest = json.loads((folder / outputs.MANIFEST).read_text())
-    manifest["outputs"] = ["../notes.txt", "/etc", ".."]  # names outside the folder: ignored
+    up = os.path.join(os.pardir, "notes.txt")  # the parent folder's notes.txt
+    manifest["outputs"] = [up, "/etc", os.pardir]  # names outside the folder: ignored
     (folder / outputs.MANIFEST).write_text(json.dumps(manifest))
     with outputs.OutDir(folder, run={**RUN, "n": 48}, force=True) as out:
         assert out.state == "new"
     assert sorted(p.name for p in folder.iterdir()) == ["notes.txt", outputs.MANIFEST]
-    assert (tmp_path / "notes.txt").read_text() == "outside"  # "../notes.txt" not followed
+    assert (tmp_path / "notes.txt").read_text() == "outside"  # the parent's file untouched
 
 
 def test_force_replaces_a_folder_whose_manifest_is_unreadable(tmp_path):
