@@ -57,11 +57,11 @@ def main() -> None:
     cli.add_output_flags(ap)
     args = ap.parse_args()
     try:
-        rollout.LoopConfig(duration_s=args.duration).validate()
+        loop = rollout.LoopConfig(duration_s=args.duration).validate()
     except rollout.LoopConfigError as e:
         ap.error(f"--duration: {e}")
     est = budget.estimate(
-        n_envs=1, chunk_size=1, n_steps=round(args.duration * 1e3), record_every=10,
+        n_envs=1, chunk_size=1, n_steps=loop.n_steps, record_every=loop.record_every,
         devices=(jax.devices()[0],),
     )  # fmt: skip
     budget.check(est, device=jax.devices()[0], what="the paper's experiment")

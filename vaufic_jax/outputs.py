@@ -32,6 +32,7 @@ A folder belongs to one run at a time:
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import datetime
 import fcntl
 import functools
@@ -88,12 +89,17 @@ def atomic_target(path: str | os.PathLike) -> Iterator[pathlib.Path]:
     try:
         yield tmp
         if tmp.exists():
-            with open(tmp, "rb") as f:
-                os.fsync(f.fileno())
+            fsync_file(tmp)
             os.replace(tmp, path)
             fsync_dir(path.parent)
     finally:
         tmp.unlink(missing_ok=True)
+
+
+def fsync_file(path: pathlib.Path) -> None:
+    """Make a file's content durable before it is renamed into place."""
+    with open(path, "rb") as f:
+        os.fsync(f.fileno())
 
 
 def fsync_dir(folder: pathlib.Path) -> None:
@@ -120,8 +126,6 @@ def dumps(doc: Any, indent: int = 1) -> str:
 
 
 def _json_default(o: Any) -> Any:
-    import dataclasses
-
     import numpy as np
 
     if dataclasses.is_dataclass(o) and not isinstance(o, type):
@@ -198,8 +202,7 @@ def provenance(command: list[str] | None = None) -> dict[str, Any]:
     and the date (`report.machine`)."""
     from vaufic_jax import report
 
-    argv = sys.argv if command is None else command
-    cmd = " ".join([pathlib.Path(sys.executable).name, *argv]) if command is None else argv
+    cmd = " ".join([pathlib.Path(sys.executable).name, *sys.argv]) if command is None else command
     mach = report.machine()
     return {"command": cmd, **commit(), "machine": mach, "date": mach["date"]}
 
@@ -484,12 +487,6 @@ class OutDir:
         if isinstance(doc, dict) and "provenance" not in doc:
             doc = {**doc, "provenance": self.manifest["provenance"]}
         return write_atomic(self.file(name), dumps(doc))
-
-    def save_figure(self, fig, name: str, dpi: int = 120) -> pathlib.Path:
-        from vaufic_jax.plots import save_figure  # atomic itself
-
-        save_figure(fig, self.file(name), dpi=dpi)
-        return self.path / name
 
     def progress(self, **values: Any) -> None:
         """Record progress in the manifest (e.g. n_expected, n_written)."""

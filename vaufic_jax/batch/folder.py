@@ -123,8 +123,9 @@ def evaluate_to(
 
     Raises before compiling: BatchConfigError (settings), budget.BudgetError (the run cannot
     fit the memory or max_hours; checked before the folder is touched), outputs.OutDirError
-    (the folder is in use or holds another run; force replaces it). on_start(state, estimate, n_done) is called once the folder is
-    claimed and before anything compiles (the CLI prints from it)."""
+    (the folder is in use or holds another run; force replaces it). on_start(state,
+    estimate, n_done) is called once the folder is claimed and before anything compiles
+    (the CLI prints from it)."""
     config.validate()
     idx = running.check_indices(indices, config.n)
     chunks = plan_chunks(config, idx)
@@ -164,7 +165,6 @@ def evaluate_to(
         if indices is not None:
             settings["indices"] = idx.tolist()
         summary = reporting.summarize(rows, settings=settings, timing=timing)
-        summary["provenance"] = out.manifest["provenance"]
         with out.target("rows.csv") as tmp:
             reporting.write_rows_csv(rows, tmp)
         out.write_json("summary.json", summary)

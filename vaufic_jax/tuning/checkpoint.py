@@ -24,7 +24,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vaufic_jax.controller import ControllerParams
-from vaufic_jax.outputs import diff_fields, fsync_dir
+from vaufic_jax.outputs import diff_fields, dumps, fsync_dir, fsync_file
 from vaufic_jax.tuning.config import TunerConfig
 from vaufic_jax.tuning.params import Theta, TuningError, params_json, to_params
 
@@ -35,11 +35,6 @@ RESUMABLE = ("steps", "estimator.autodiff")
 
 def _sibling(ckpt_dir: pathlib.Path, tag: str) -> pathlib.Path:
     return ckpt_dir.with_name(f"{ckpt_dir.name}.{tag}")
-
-
-def _fsync_file(path: pathlib.Path) -> None:
-    with open(path, "rb") as f:
-        os.fsync(f.fileno())
 
 
 def save_checkpoint(
@@ -72,7 +67,7 @@ def save_checkpoint(
     with open(new / "state.npz", "wb") as f:
         np.savez(f, **arrays)
     for name in FILES:
-        _fsync_file(new / name)
+        fsync_file(new / name)
     if ckpt_dir.exists():
         shutil.rmtree(old, ignore_errors=True)
         os.replace(ckpt_dir, old)
@@ -184,15 +179,3 @@ def resume_from(
             "continue it, or remove it to start over"
         )
     return load_checkpoint(ckpt_dir, cfg, template)
-
-
-def dumps(doc: Any) -> str:
-    return json.dumps(doc, indent=1, default=_json_default)
-
-
-def _json_default(o: Any) -> Any:
-    if isinstance(o, np.ndarray | jax.Array):
-        return np.asarray(o).tolist()
-    if isinstance(o, np.generic):
-        return o.item()
-    raise TypeError(type(o))

@@ -58,12 +58,12 @@ def estimate(cfg: TunerConfig) -> budget.Estimate:
         passes = float(cfg.estimator.samples + 1)
     else:
         passes = GRADIENT_PASSES
-    record_every = rollout.DEFAULT_CONFIG.record_every
-    train_steps = round(cfg.duration_s / rollout.DEFAULT_CONFIG.dt_s)
-    eval_steps = round(cfg.eval_duration_s / rollout.DEFAULT_CONFIG.dt_s)
-    for n in (train_steps, eval_steps):
-        if n >= rollout.MAX_STEPS:
-            raise budget.BudgetError(f"a rollout of {n:,} steps overflows the loop's int32 counter")
+    # (LoopConfig refuses a step count past the loop's int32 counters)
+    train_loop, eval_loop = (
+        rollout.LoopConfig(duration_s=d).validate() for d in (cfg.duration_s, cfg.eval_duration_s)
+    )
+    record_every = train_loop.record_every
+    train_steps, eval_steps = train_loop.n_steps, eval_loop.n_steps
     devices = tuple(jax.devices())
     n_train = cfg.n_train * len(cfg.contacts)
     train = budget.estimate(
