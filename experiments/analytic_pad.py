@@ -7,7 +7,7 @@ they are: the depth scale s (timeconst / sqrt(s), solimp width / s: the same for
 of the depth) and the friction rows' solref (solreffriction). Two runs in the C reference
 loop (Table I, oracle vision, every 1 kHz step):
 - the static compression: the robot pushes 15 N on a flat surface, no motion, 4 s; the
-  surface height minus the ee's over the last 0.5 s (as tests/test_contact.py measures it);
+  surface height minus the ee's over the last 0.5 s (as tests/physics/test_contact.py measures it);
 - the chatter: the paper's experiment, 12 s; the true normal force's standard deviation in
   each second from 6 s on (the wiping starts near 7 s).
 Also the first-contact impact peak of the true normal force (1 kHz). The variants: the

@@ -27,7 +27,7 @@ from vaufic_jax import controller as ctl
 
 # The suite's float32 tolerances are float32's: run in JAX's default dtype whatever the caller's
 # environment says (the library itself never changes this setting; float64 checks use
-# `jax.enable_x64(True)` blocks, and tests/test_import.py runs float64 in a subprocess).
+# `jax.enable_x64(True)` blocks, and tests/repo/test_import.py runs float64 in a subprocess).
 jax.config.update("jax_enable_x64", False)
 
 # Like diffrax: any implicit rank promotion (e.g. (3,) + (3, 1)) is an error in the tests of

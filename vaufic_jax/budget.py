@@ -24,7 +24,7 @@ from vaufic_jax.errors import Error
 # One recorded sample of `rollout.Trajectory`: 65 float32 values and one bool (t_s, q (7),
 # p_0_ee (3), R_0_ee (9), p_0_d (3), x_err_ee, f_ext_ee, f_true_ee, f_d_ee (6 each), rho_align,
 # rho_frc, C, theta_rad, zeta, S_ti_j, S_tf_j, tau_nm (7), surface_normal_0 (3),
-# surface_height_m, in_contact), rounded up to 4 bytes for the bool. tests/test_batch_folder.py
+# surface_height_m, in_contact), rounded up to 4 bytes for the bool. tests/batch/test_batch_folder.py
 # checks it against the trajectory's real shapes.
 RECORD_BYTES = 66 * 4
 # Compiled programs, the MJX model and the compile's own peak (the tuner's 1.4-1.8 GB RSS).

@@ -12,7 +12,7 @@ unreachable start pose, an inconsistent loop or batch configuration, ...) derive
 Each domain error also keeps the builtin base it describes (`ValueError` for bad inputs,
 `RuntimeError` for a vision runner that is closed or timed out), so ``except ValueError``
 keeps working. Errors are defined in the module they belong to (e.g.
-`controller.InvalidParameterError`); `tests/test_errors.py` checks that every one of them
+`controller.InvalidParameterError`); `tests/repo/test_errors.py` checks that every one of them
 derives from `Error`.
 """
 

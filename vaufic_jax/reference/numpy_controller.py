@@ -8,7 +8,7 @@
 Everything is a dict of float64 arrays (`as_float64_dict` turns the library's pytrees into
 them). This module imports nothing from the library: it is written from the paper's
 equations and the readings the library's docstrings name, so that comparing the two checks
-both (tests/test_controller_reference.py per step, tests/test_reference_loop.py in the
+both (tests/controller/test_controller_reference.py per step, tests/loop/test_reference_loop.py in the
 closed loop). The readings:
 
 - f~ = f_d - f_ext (the sign that converges), PI on the axes `force_axes_ee`, the integral
@@ -32,7 +32,7 @@ closed loop). The readings:
 
 Unlike the library (which works in the ee frame and rotates once) this works in the BASE
 frame; agreement also checks that equivalence. Rotations use MuJoCo C's quaternion functions
-(mju_*), float64, which tests/test_reference_loop.py checks against scipy. Only the paper's
+(mju_*), float64, which tests/loop/test_reference_loop.py checks against scipy. Only the paper's
 exact switches are implemented (no smooth surrogates).
 """
 

@@ -427,7 +427,7 @@ def test_jax_and_numpy_models_agree_deep_in_a_steps_wall():
         )
 
 
-CHATTER = pathlib.Path(__file__).resolve().parents[1] / "experiments" / "chatter.py"
+CHATTER = pathlib.Path(__file__).resolve().parents[2] / "experiments" / "chatter.py"
 
 
 def test_chatter_cli_rejects_bad_vary_gains_and_omega(tmp_path):

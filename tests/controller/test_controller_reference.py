@@ -9,7 +9,7 @@ when rho_align <= realign_rho; rho_align integrated exactly over the step). It w
 BASE frame (K_C,t = rho R K_max,t R^T, eq. stiffness) where the library works in the ee frame
 and rotates once, so agreement also checks that equivalence. Its rotations use MuJoCo C's
 quaternion functions; the rotation-level tests here compare with scipy. The same reference
-drives the closed-loop comparison with C MuJoCo (tests/test_reference_loop.py).
+drives the closed-loop comparison with C MuJoCo (tests/loop/test_reference_loop.py).
 
 Inputs are drawn in float64, rounded to float32 (the library's dtype) and the rounded values
 fed to both sides; tolerances are named below.

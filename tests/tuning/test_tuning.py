@@ -887,7 +887,7 @@ def test_cmaes_real_loop_end_to_end(tmp_path: pathlib.Path):
 def test_optimize_gains_quick_defaults_and_overrides():
     import importlib.util
 
-    path = pathlib.Path(__file__).resolve().parents[1] / "tuning" / "optimize_gains.py"
+    path = pathlib.Path(__file__).resolve().parents[2] / "tuning" / "optimize_gains.py"
     spec = importlib.util.spec_from_file_location("optimize_gains", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
@@ -912,7 +912,7 @@ def _front_script():
     """tuning/front.py as a module (a script, not part of the package)."""
     import importlib.util
 
-    path = pathlib.Path(__file__).resolve().parents[1] / "tuning" / "front.py"
+    path = pathlib.Path(__file__).resolve().parents[2] / "tuning" / "front.py"
     spec = importlib.util.spec_from_file_location("front", path)
     mod = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(mod)
@@ -1003,7 +1003,7 @@ def test_env_batch_gives_the_same_gradient_as_one_at_a_time():
 
 
 def _add_transfer(args):
-    script = pathlib.Path(__file__).resolve().parents[1] / "tuning" / "add_transfer.py"
+    script = pathlib.Path(__file__).resolve().parents[2] / "tuning" / "add_transfer.py"
     return subprocess.run(
         [sys.executable, str(script), *args], capture_output=True, text=True, timeout=600
     )
@@ -1053,7 +1053,7 @@ def test_add_transfer_adds_entries_and_keeps_the_rest(tmp_path):
 def test_heldout_in_the_reference_loop_matches_the_mjx_loop():
     """The C reference loop's held-out evaluation (transfer) against the MJX loop's on the
     same curvature, oracle vision, 0.6 s through the first contact: the same metrics within
-    the two loops' agreement (tests/test_reference_loop.py: float32 vs float64, and the
+    the two loops' agreement (tests/loop/test_reference_loop.py: float32 vs float64, and the
     contact's impact amplifies the difference)."""
     cfg = tuning.TunerConfig(n_heldout=1, eval_duration_s=0.6)
     cand = {"table1": controller.make_params()}

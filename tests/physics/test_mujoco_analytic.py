@@ -4,7 +4,7 @@ surface's tangent plane at its nearest point, elliptic cone (contact.mujoco_anal
 The nearest point is checked against a brute-force search and its numpy twin; the model
 against MuJoCo's own plane contact on a flat surface (where the tangent plane is the surface,
 so the two must be the same simulation); its start-contact check against the geometry. The
-MJX loop against the C reference loop under this model: tests/test_reference_loop.py.
+MJX loop against the C reference loop under this model: tests/loop/test_reference_loop.py.
 """
 
 import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)

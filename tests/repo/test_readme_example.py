@@ -10,7 +10,7 @@ import pathlib
 
 import pytest
 
-README = pathlib.Path(__file__).resolve().parents[1] / "README.md"
+README = pathlib.Path(__file__).resolve().parents[2] / "README.md"
 BEGIN, END = "<!-- readme-example -->", "<!-- /readme-example -->"
 
 SNIPPET = """\

@@ -26,7 +26,7 @@ import pytest
 from vaufic_jax import batch, budget, outputs
 from vaufic_jax.batch import folder
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 CLI = [sys.executable, str(ROOT / "experiments" / "batch_eval.py")]
 CFG = batch.BatchConfig(n=5, seed=0, vision="oracle", duration_s=0.3, chunk_size=2)
 

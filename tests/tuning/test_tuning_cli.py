@@ -21,7 +21,7 @@ import pytest
 from vaufic_jax import cli, controller, outputs, tuning
 from vaufic_jax.tuning import checkpoint
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 BASE = ["--n-train", "2", "--n-heldout", "0", "--steps", "2"]
 
 

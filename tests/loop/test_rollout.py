@@ -15,7 +15,7 @@ from vaufic_jax.scenes import surfaces
 from vaufic_jax import controller, experiment, passivity, robot, rollout
 from vaufic_jax.policy import paper_policy
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 DURATION_S = 0.5
 # Split step vs mjx.step: the same ops in two XLA programs, fused differently, so their
 # rounding differs by FMA contraction and order (CPU-dependent). In float32 they were seen
@@ -81,7 +81,7 @@ def test_healthy_env_runs_and_makes_contact(setup):
 
 def test_loop_runs_in_float32_by_default(setup):
     """Without jax_enable_x64 every float of the loop is float32 (float64 when the user
-    enables x64: tests/test_import.py)."""
+    enables x64: tests/repo/test_import.py)."""
     leaves = jax.tree_util.tree_leaves_with_path(setup["traj"])
     floats = {jax.tree_util.keystr(k): v.dtype for k, v in leaves if v.dtype.kind == "f"}
     assert len(floats) >= 18 and set(floats.values()) == {np.dtype(np.float32)}, floats

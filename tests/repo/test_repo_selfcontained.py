@@ -19,7 +19,7 @@ import subprocess
 
 import pytest
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 SELF = pathlib.Path(__file__).resolve().relative_to(ROOT).as_posix()
 
 # Patterns are assembled from pieces so this file's own source does not match them.

@@ -60,7 +60,7 @@ from vaufic_jax.batch.config import auto_chunk
 from vaufic_jax.controller import make_params
 from vaufic_jax.policy import paper_policy
 
-ROOT = pathlib.Path(__file__).resolve().parents[1]
+ROOT = pathlib.Path(__file__).resolve().parents[2]
 SEED = 0
 N_ENVS = 4
 DURATION_S = 0.3

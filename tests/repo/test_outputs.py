@@ -155,7 +155,7 @@ def test_diff_fields_names_nested_and_missing_fields():
 def test_provenance_names_the_commit_of_this_checkout():
     p = outputs.provenance(["x"])
     assert p["command"] == ["x"] and p["machine"]["cores"] == os.cpu_count()
-    if (pathlib.Path(__file__).resolve().parents[1] / ".git").exists():
+    if (pathlib.Path(__file__).resolve().parents[2] / ".git").exists():
         assert len(p["commit"]) == 40 and isinstance(p["dirty"], bool)
     assert time.strptime(p["date"], "%Y-%m-%d %H:%M UTC")
 

@@ -860,7 +860,7 @@ STEP_CASE = [
 # Public functions covered elsewhere: make_params takes Python and numpy values by design
 # (test_make_params_accepts_table_i_and_diagonal_matrices); require_params and
 # params_to_json check and serialise ControllerParams, no arrays of the law
-# (tests/test_errors.py, tests/test_batch_folder.py).
+# (tests/repo/test_errors.py, tests/batch/test_batch_folder.py).
 NOT_IN_INPUT_CASES = {"params.make_params", "params.require_params", "params.params_to_json"}
 INPUT_MODULES = {
     "so3": so3,
