@@ -28,6 +28,9 @@ and flagged (`Trajectory.failed`); the rest of the batch goes on.
 
 from __future__ import annotations
 
+import math
+import numbers
+
 import jax
 import jax.numpy as jnp
 from mujoco import mjx
@@ -41,6 +44,7 @@ from vaufic_jax.controller import step as controller_step
 from vaufic_jax.errors import Error
 from vaufic_jax.policy import WipingPolicy
 from vaufic_jax.scenes import surfaces
+from vaufic_jax.vision.camera import PRESETS
 from vaufic_jax.vision.modes import vision_mode
 from vaufic_jax.vision.types import VisionConfigError
 
@@ -90,11 +94,38 @@ class LoopConfig:
     contact: str = static_field(default="smooth")
     smooth_contact: SmoothContactParams = static_field(default=SmoothContactParams())
 
+    def __post_init__(self) -> None:
+        self.validate()  # a LoopConfig that exists is valid: errors name the field and choices
+
     @property
     def n_steps(self) -> int:
         return round(self.duration_s / self.dt_s)
 
     def validate(self) -> LoopConfig:
+        """Check every field (run when the config is built; returns self). Raises
+        LoopConfigError naming the field and, for a mode, the valid choices."""
+        for name in ("duration_s", "dt_s"):
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
+                raise LoopConfigError(f"{name} must be a finite number of seconds, got {v!r}")
+        for name in ("vision_period_steps", "vision_latency_steps", "record_every",
+                     "truncate_steps"):  # fmt: skip
+            v = getattr(self, name)
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral):
+                raise LoopConfigError(f"{name} must be an int, got {v!r}")
+        for name in ("depth_noise", "checkpoint"):
+            if not isinstance(getattr(self, name), bool):
+                raise LoopConfigError(f"{name} must be a bool, got {getattr(self, name)!r}")
+        if self.camera_preset not in PRESETS:
+            raise LoopConfigError(
+                f"camera_preset must be one of {sorted(PRESETS)}, got {self.camera_preset!r}"
+            )
+        if not isinstance(self.options, ControllerOptions):
+            raise LoopConfigError(f"options must be ControllerOptions, got {self.options!r}")
+        if not isinstance(self.smooth_contact, SmoothContactParams):
+            raise LoopConfigError(
+                f"smooth_contact must be SmoothContactParams, got {self.smooth_contact!r}"
+            )
         try:
             vision_mode(self.vision)
             contact_model(self.contact)

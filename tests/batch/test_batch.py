@@ -114,7 +114,12 @@ def _diff(a: dict, b: dict, rtol: float = 0.0, atol: float = 0.0, skip=(), peak_
     ],
 )  # fmt: skip
 def test_bad_settings_raise_domain_errors_before_any_compile(change):
-    cfg = BatchConfig(**{**dict(vision="oracle", duration_s=DURATION_S), **change})
+    settings = {**dict(vision="oracle", duration_s=DURATION_S), **change}
+    if "devices" not in change:  # every setting but the devices is checked when built
+        with pytest.raises(BatchConfigError):
+            BatchConfig(**settings)
+        return
+    cfg = BatchConfig(**settings)
     with pytest.raises(BatchConfigError):
         cfg.validate()
     with pytest.raises(BatchConfigError):

@@ -172,6 +172,33 @@ def test_config_errors():
         rollout.LoopConfig(vision="camera").validate()
 
 
+@pytest.mark.parametrize(
+    ("change", "match"),
+    [
+        (dict(contact="mujoco_analitic"), r"contact must be one of \['mujoco', 'mujoco_analytic'"),
+        (dict(vision="camera"), r"vision must be one of \['external', 'jax', 'none', 'oracle'\]"),
+        (dict(camera_preset="64x64"), r"camera_preset must be one of \['128x96'"),
+        (dict(duration_s="20"), "duration_s must be a finite number"),
+        (dict(dt_s=float("nan")), "dt_s must be a finite number"),
+        (dict(record_every=2.5), "record_every must be an int"),
+        (dict(vision_period_steps=True), "vision_period_steps must be an int"),
+        (dict(truncate_steps=-10), "truncate_steps"),
+        (dict(checkpoint="yes"), "checkpoint must be a bool"),
+        (dict(depth_noise=1), "depth_noise must be a bool"),
+        (dict(options=None), "options must be ControllerOptions"),
+        (dict(smooth_contact={}), "smooth_contact must be SmoothContactParams"),
+        (dict(duration_s=1.0, record_every=7), "record_every=7 must divide"),
+    ],
+)  # fmt: skip
+def test_config_refused_when_built(change, match):
+    """A LoopConfig that exists is valid: a misspelt mode fails where it is written, naming
+    the choices, not at `rollout` (issue 29, item 7)."""
+    with pytest.raises(rollout.LoopConfigError, match=match):
+        rollout.LoopConfig(**change)
+    with pytest.raises(rollout.LoopConfigError, match=match):
+        rollout.DEFAULT_CONFIG.replace(**change)
+
+
 def test_start_out_of_reach_is_a_clear_error():
     surf = surfaces.flat(0.02)
     cm = experiment.model_for(surf)

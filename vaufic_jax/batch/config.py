@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import numbers
 from collections.abc import Sequence
 
 import jax
@@ -155,8 +156,21 @@ class BatchConfig:
     criteria: SuccessCriteria = SuccessCriteria()
     pipeline_depth: int = 2
 
+    def __post_init__(self) -> None:
+        self._check_settings()  # built valid; the devices are checked by `validate`
+
     def validate(self) -> BatchConfig:
         """Check every setting (and the devices); return self. Raises BatchConfigError."""
+        self._check_settings()
+        try:
+            sensing.observer_params(noise_std_nm=self.observer_noise_nm)
+        except sensing.SensingInputError as e:
+            raise BatchConfigError(str(e)) from e
+        self.resolved_devices()
+        return self
+
+    def _check_settings(self) -> None:
+        """Every field but the devices (no array is built: runs when the config is built)."""
         if not _is_int(self.n) or self.n < 1:
             raise BatchConfigError(f"n must be an int >= 1, got {self.n!r}")
         if not _is_int(self.seed) or not 0 <= self.seed < 2**32:
@@ -190,18 +204,17 @@ class BatchConfig:
             raise BatchConfigError(f"criteria must be SuccessCriteria, got {self.criteria!r}")
         self.start_jitter.validate(StartPose())
         self.criteria.validate()
-        try:
-            sensing.observer_params(noise_std_nm=self.observer_noise_nm)
-        except sensing.SensingInputError as e:
-            raise BatchConfigError(str(e)) from e
+        noise = self.observer_noise_nm
+        if isinstance(noise, bool) or not isinstance(noise, numbers.Real) or not noise >= 0:
+            raise BatchConfigError(f"observer_noise_nm must be a number >= 0, got {noise!r}")
+        if not math.isfinite(noise):
+            raise BatchConfigError(f"observer_noise_nm must be finite, got {noise!r}")
         loop = self.loop_config()
         if loop.n_steps // loop.record_every < 2:
             raise BatchConfigError(
                 f"duration_s={self.duration_s} records {loop.n_steps // loop.record_every} "
                 f"sample(s) (every {loop.record_every} steps); the metrics need at least 2"
             )
-        self.resolved_devices()
-        return self
 
     def loop_config(self) -> rollout.LoopConfig:
         """The loop's static configuration (part of the compiled programs' cache key)."""

@@ -200,3 +200,16 @@ class ControllerOptions:
     force_shaping: bool = static_field(default=True)
     damp_velocity_error: bool = static_field(default=False)
     smoothing: Smoothing = static_field(default=Smoothing())
+
+    def __post_init__(self) -> None:
+        """Checked when built: every switch a bool, `smoothing` a `Smoothing`."""
+        for f in ("use_tanks", "adaptive_stiffness", "use_vision", "monitor_vision_terms",
+                  "force_shaping", "damp_velocity_error"):  # fmt: skip
+            if not isinstance(getattr(self, f), bool):
+                raise InvalidParameterError(
+                    f"ControllerOptions.{f} must be a bool, got {getattr(self, f)!r}"
+                )
+        if not isinstance(self.smoothing, Smoothing):
+            raise InvalidParameterError(
+                f"ControllerOptions.smoothing must be a Smoothing, got {self.smoothing!r}"
+            )

@@ -8,6 +8,9 @@ switch's own scale, so gradients flow through it. Arguments are passed already d
 their physical scale, so one dimensionless temperature serves every switch.
 """
 
+import math
+import numbers
+
 import jax
 import jax.numpy as jnp
 
@@ -24,6 +27,21 @@ class Smoothing:
 
     enabled: bool = static_field(default=False)
     temperature: float = static_field(default=0.05)
+
+    def __post_init__(self) -> None:
+        """Checked when built: enabled a bool, temperature a finite number > 0."""
+        t = self.temperature
+        if not isinstance(self.enabled, bool):
+            msg = f"Smoothing.enabled must be a bool, got {self.enabled!r}"
+        elif (
+            isinstance(t, bool) or not isinstance(t, numbers.Real) or not math.isfinite(t) or t <= 0
+        ):
+            msg = f"Smoothing.temperature must be a finite number > 0, got {t!r}"
+        else:
+            return
+        from vaufic_jax.controller.params import InvalidParameterError  # (params imports us)
+
+        raise InvalidParameterError(msg)
 
 
 EXACT = Smoothing()

@@ -113,10 +113,21 @@ class TunerConfig:
     eval_duration_s: float = 20.0
     start: dict[str, Any] | None = None
 
+    def __post_init__(self) -> None:
+        self._check(start=False)  # built valid; `start`'s values are checked by `validate`
+
     def validate(self) -> TunerConfig:
+        """Check every setting, `start` too; return self. Raises TuningError."""
+        return self._check(start=True)
+
+    def _check(self, start: bool) -> TunerConfig:
         check_names(self.names)
-        if self.start is not None:
+        if start and self.start is not None:
             self.start_theta()  # raises on names not tuned or values outside the box
+        if not isinstance(self.loss, LossConfig):
+            raise TuningError(f"loss must be a LossConfig, got {self.loss!r}")
+        if not isinstance(self.estimator, EstimatorConfig):
+            raise TuningError(f"estimator must be an EstimatorConfig, got {self.estimator!r}")
         self.loss.validate()
         self.estimator.validate()
         if self.method not in METHODS:

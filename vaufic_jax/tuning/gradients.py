@@ -89,6 +89,9 @@ class EstimatorConfig:
     confidence: float = 0.95  # alpha_order: 1 - delta of the Bernstein bound
     autodiff: str = "auto"  # how a first-order gradient is taken (`resolve_autodiff`)
 
+    def __post_init__(self) -> None:
+        self.validate()  # built valid
+
     def validate(self) -> EstimatorConfig:
         if self.name not in ESTIMATORS:
             raise TuningError(f"estimator must be one of {ESTIMATORS}, got {self.name!r}")

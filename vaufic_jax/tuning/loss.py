@@ -103,6 +103,9 @@ class LossConfig:
         return cls(force=0.0, motion=1.0, path=1.0, alignment=0.5, contact=10.0, tank=10.0,
                    force_settled=1.0, force_true_settled=1.0, impact=1.0, relative=True)  # fmt: skip
 
+    def __post_init__(self) -> None:
+        self.validate()  # built valid
+
     def validate(self) -> LossConfig:
         for t in self.TERMS:
             w = getattr(self, t)
