@@ -101,7 +101,7 @@ def family_surfaces() -> dict[str, surfaces.Surface]:
 
 
 def run(
-    surface: surfaces.Surface,
+    surface: surfaces.Surface | None = None,
     *,
     params=None,
     options: ControllerOptions | None = None,
@@ -113,7 +113,8 @@ def run(
     policy=None,
     progress=None,
 ):
-    """One run of the experiment on `surface`: (trajectory, C model, host vision stats or None).
+    """One run of the experiment on `surface` (default: the paper's,
+    `scenes.surfaces.paper_surface()`): (trajectory, C model, host vision stats or None).
 
     vision: "open3d" (host pipeline beside the loop, as in the paper), "jax", "oracle", "none".
     contact: a model of `contact.CONTACT_MODELS` ("smooth", "mujoco" or "mujoco_analytic").
@@ -122,6 +123,7 @@ def run(
     from vaufic_jax import controller, rollout, rollout_host
     from vaufic_jax.policy import paper_policy
 
+    surface = surfaces.paper_surface() if surface is None else surface
     params = controller.make_params() if params is None else params
     controller.require_params(params, "experiment.run(params=...)")
     policy = paper_policy() if policy is None else policy

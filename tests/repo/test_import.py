@@ -148,3 +148,41 @@ def test_default_float_follows_the_users_setting(x64):
     """
     expect = "float64" if x64 == "1" else "float32"
     assert _run(code, JAX_ENABLE_X64=x64).stdout.split() == [expect, expect]
+
+
+def test_top_level_names_load_lazily():
+    """`import vaufic_jax` leaves jax unimported; each top-level name is the documented
+    object, loaded on first use; an unknown name is an AttributeError."""
+    code = """
+        import sys
+        import vaufic_jax
+        assert "jax" not in sys.modules and "mujoco" not in sys.modules
+        from vaufic_jax import batch, compile_cache, experiment, tuning
+        assert vaufic_jax.run_experiment is experiment.run
+        assert vaufic_jax.evaluate_batch is batch.evaluate
+        assert vaufic_jax.BatchConfig is batch.BatchConfig
+        assert vaufic_jax.tune is tuning.tune
+        assert vaufic_jax.TunerConfig is tuning.TunerConfig
+        assert vaufic_jax.enable_compile_cache is compile_cache.enable_compile_cache
+        assert set(vaufic_jax.__all__) <= set(dir(vaufic_jax))
+        try:
+            vaufic_jax.no_such_name
+        except AttributeError as e:
+            print("AttributeError", e)
+    """
+    assert "no_such_name" in _run(code).stdout
+
+
+def test_enable_compile_cache_sets_jax_cache_dir(tmp_path):
+    """One call turns the persistent cache on: the folder given, else
+    $JAX_COMPILATION_CACHE_DIR; created if missing and returned."""
+    code = f"""
+        import jax, vaufic_jax
+        here = vaufic_jax.enable_compile_cache({str(tmp_path / "a")!r})
+        assert jax.config.jax_compilation_cache_dir == str(here), here
+        assert here.is_dir() and here.name == "a"
+        from_env = vaufic_jax.enable_compile_cache()
+        assert from_env.name == "b" and jax.config.jax_compilation_cache_dir == str(from_env)
+        print("ok")
+    """
+    assert _run(code, JAX_COMPILATION_CACHE_DIR=str(tmp_path / "b")).stdout.strip() == "ok"
