@@ -12,9 +12,11 @@
 #   bash experiments/gpu_batch.sh batch10k "$OUT/batch_10k"     # 10,000 curvatures, oracle vision
 #   bash experiments/gpu_batch.sh throughput "$OUT/bench"       # benchmark.py sweep + profile
 #   bash experiments/gpu_batch.sh trace "$OUT/trace"            # XLA profile of one batch run
-#   bash experiments/gpu_batch.sh tunecost "$OUT/tunecost" [ARGS]  # gradient vs forward cost,
-#     e.g. --cost-n 11 --cost-duration 20 --env-batch 11 --cost-extra jacfwd:20:1:11 (forward mode)
-#   bash experiments/gpu_batch.sh tuners "$OUT/tuners" [ARGS]   # adam vs CMA-ES benchmark
+#   bash experiments/gpu_batch.sh tunecost "$OUT/tunecost" [ARGS]  # gradient vs forward cost
+#     (experiments/studies/gradient_cost),
+#     e.g. --n 11 --duration 20 --env-batch 11 --extra jacfwd:20:1:11 (forward mode)
+#   bash experiments/gpu_batch.sh tuners "$OUT/tuners" [ARGS]   # adam vs CMA-ES
+#     (experiments/studies/tuner_vs_cmaes)
 #   bash experiments/gpu_batch.sh tune DIR SECONDS [ARGS]       # optimize_gains.py, resumable,
 #     e.g. --method cmaes --contact smooth mujoco --train-exact (the contact ensemble), with
 #     --tune-damping for the tangential damping that the MuJoCo contact's chatter needs
@@ -77,14 +79,15 @@ case "$cmd" in
     # One gradient of the training batch against its forward loss, one environment at a time
     # (lax.map) and the batch vmapped (--env-batch), each in its own process.
     shift 2
-    PYTHONPATH="$site" python3 tuning/benchmark_tuner.py --out "$out" --cost-only \
-      --measure-cost "$@" 2>&1 | tee "$out.log"
+    PYTHONPATH="$site" python3 experiments/studies/gradient_cost/gradient_cost.py --out "$out" \
+      "$@" 2>&1 | tee "$out.log"
     ;;
   tuners)
     out="${2:?output folder}"
     # adam (gradients through the loop) vs CMA-ES, 3 seeds, the same rollout budget.
     shift 2
-    PYTHONPATH="$site" python3 tuning/benchmark_tuner.py --out "$out" "$@" 2>&1 | tee "$out.log"
+    PYTHONPATH="$site" python3 experiments/studies/tuner_vs_cmaes/tuner_vs_cmaes.py --out "$out" \
+      "$@" 2>&1 | tee "$out.log"
     ;;
   tune)
     out="${2:?output folder}"

@@ -427,7 +427,7 @@ def test_jax_and_numpy_models_agree_deep_in_a_steps_wall():
         )
 
 
-CHATTER = pathlib.Path(__file__).resolve().parents[2] / "experiments" / "chatter.py"
+CHATTER = pathlib.Path(__file__).resolve().parents[2] / "experiments/studies/chatter/chatter.py"
 
 
 def test_chatter_cli_rejects_bad_vary_gains_and_omega(tmp_path):
@@ -441,8 +441,9 @@ def test_chatter_cli_rejects_bad_vary_gains_and_omega(tmp_path):
 
 
 def test_chatter_speed_sorts_candidates_of_several_runs_by_sliding_speed(tmp_path):
-    """experiments/chatter_speed.py: the candidates of two runs in one table, slowest first,
-    labelled with their circle's rate; a run without chatter.json is an error."""
+    """experiments/studies/chatter/chatter_speed.py: the candidates of two runs in one
+    table, slowest first, labelled with their circle's rate; a run without chatter.json is
+    an error."""
 
     def row(v, e):
         keys = ("off_surface_fraction", "motion_mae_x_mm", "motion_mae_y_mm")
@@ -472,8 +473,9 @@ def test_chatter_speed_sorts_candidates_of_several_runs_by_sliding_speed(tmp_pat
 
 
 def test_pad_contact_probe_model_swaps_the_surface_geom_cone_and_friction():
-    """experiments/pad_contact.py: the plane lies at the flat surface's height, the cone and
-    the pads' sliding friction are set, and the scene's model is left as it was."""
+    """experiments/studies/chatter/pad_contact.py: the plane lies at the flat surface's
+    height, the cone and the pads' sliding friction are set, and the scene's model is left
+    as it was."""
     sys.path.insert(0, str(CHATTER.parent))
     try:
         import pad_contact
@@ -495,8 +497,9 @@ def test_pad_contact_probe_model_swaps_the_surface_geom_cone_and_friction():
 
 @pytest.mark.slow
 def test_pad_contact_cli_writes_a_row_per_setting(tmp_path):
-    """experiments/pad_contact.py end to end (2 s, C loop): Table I under the four contact
-    settings and one more friction, a row each in the json and the markdown."""
+    """experiments/studies/chatter/pad_contact.py end to end (2 s, C loop): Table I under
+    the four contact settings and one more friction, a row each in the json and the
+    markdown."""
     script = CHATTER.parent / "pad_contact.py"
     cmd = [sys.executable, str(script), "--out", str(tmp_path), "--duration", "2",
            "--friction", "1.0"]  # fmt: skip
@@ -513,8 +516,9 @@ def test_pad_contact_cli_writes_a_row_per_setting(tmp_path):
 
 @pytest.mark.slow
 def test_chatter_cli_splits_each_candidates_force_error(tmp_path):
-    """experiments/chatter.py on one curvature: Table I and its damped variant, each env's
-    bands and the files; the bands' squares add up to the total's (nearly orthogonal)."""
+    """experiments/studies/chatter/chatter.py on one curvature: Table I and its damped
+    variant, each env's bands and the files; the bands' squares add up to the total's
+    (nearly orthogonal)."""
     cmd = [sys.executable, str(CHATTER), "--out", str(tmp_path), "--n", "1", "--duration",
            "1.5", "--contact", "smooth", "--vary", "damping_ratio@01=5"]  # fmt: skip
     proc = subprocess.run(cmd, capture_output=True, text=True, timeout=900)

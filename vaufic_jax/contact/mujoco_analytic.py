@@ -51,8 +51,8 @@ PLANE_NAME = "pad_{}_plane"  # the scene's inert planes, one per pad sphere (wip
 # Matching that by scaling the pad's depth (timeconst / sqrt(3), solimp width / 3: the same
 # force at a third of the depth) was measured and not taken: the impact peak doubles
 # (179-181 against 91 N, paper's experiment) and the sliding pad chatters again unless the
-# friction rows get a softer solref than the normal row (`experiments/analytic_pad.py`,
-# docs/contact.md).
+# friction rows get a softer solref than the normal row
+# (`experiments/studies/analytic_pad/analytic_pad.py`, docs/contact.md).
 
 
 def plane_geoms(m: mujoco.MjModel | mjx.Model) -> tuple[int, ...]:

@@ -1,6 +1,6 @@
 """The pad's force chatter at 1 kHz: Table I against tuned gains, split into bands.
 
-    python experiments/chatter.py --out experiments/results/chatter_mujoco \\
+    python experiments/studies/chatter/chatter.py --out experiments/studies/chatter/results/mujoco \\
         --gains ensemble=tuning/results/contact_ensemble/summary.json --vary damping_ratio@01=3
 
 Rolls the held-out curvatures of the tuner (`tuning.TunerConfig`'s seed and stratified
@@ -234,7 +234,7 @@ def _run(args, out: outputs.OutDir, cands: dict, config, scenes, keys, kinds: tu
     policy = wiping_policy(omega_rad_s=args.omega)
     fn = make_rollout_batch(eval_model(), config, policy, env_batch=1)
     doc = {
-        "command": " ".join(["python", "experiments/chatter.py", *sys.argv[1:]]),
+        "command": " ".join(["python", "experiments/studies/chatter/chatter.py", *sys.argv[1:]]),
         "contact": args.contact, "n": args.n, "duration_s": args.duration, "vision": args.vision,
         "omega_rad_s": args.omega, "damp_velocity_error": args.damp_velocity_error,
         "machine": f"{platform.processor() or platform.machine()}, {jax.devices()[0].platform}",

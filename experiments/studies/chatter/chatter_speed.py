@@ -1,9 +1,10 @@
 """The pad's force chatter against the speed it slides at, over several chatter.py runs.
 
-    python experiments/chatter_speed.py --out experiments/results/chatter_speed/summary \\
-        experiments/results/chatter_speed/{omega2,omega1.5,omega1,omega0.5,velocity_error}
+    python experiments/studies/chatter/chatter_speed.py \\
+        --out experiments/studies/chatter/results/speed/summary \\
+        experiments/studies/chatter/results/speed/{omega2,omega1.5,omega1,omega0.5,velocity_error}
 
-Reads each DIR/chatter.json (`experiments/chatter.py`) and puts every candidate on one
+Reads each DIR/chatter.json (`chatter.py`, beside this script) and puts every candidate on one
 pair of axes, whatever set its speed (a gain, the circle's rate --omega, or
 --damp-velocity-error): the settled true force error's RMS against the mean tangential speed
 of the ee (`metrics.sliding_speed_m_s`), means over the run's curvatures and each curvature

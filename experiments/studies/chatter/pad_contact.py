@@ -1,7 +1,7 @@
 """Which part of MuJoCo's pad contact makes the sliding pad chatter: the height field's
 prism contacts, the pyramidal friction cone, or both.
 
-    python experiments/pad_contact.py --out experiments/results/pad_contact
+    python experiments/studies/chatter/pad_contact.py --out experiments/studies/chatter/results/pad_contact
 
 Runs Table I on the held-out flat curvature in the C reference loop (float64; `--loop mjx`:
 the MJX loop, float32; oracle vision, exact law, every 1 kHz step recorded) under the
@@ -11,7 +11,7 @@ cone, and both. `--friction` adds Table I runs under the four at other sliding f
 coefficients; `--gains NAME=PATH` (a summary.json or params.json, as chatter.py's) runs
 tuned gains beside Table I under the four, to see whether a smooth-trained improvement
 holds under a MuJoCo contact that does not chatter. Per run: the
-settled true-force error (RMSE, its part below 5 Hz, peak frequency; `experiments/chatter.py`'s
+settled true-force error (RMSE, its part below 5 Hz, peak frequency; `chatter.py`'s
 row), the fraction of samples with the pad off the surface, the pad's sliding speed, the
 motion error and the first-contact impact. Writes DIR/pad_contact.{json,md}.
 
@@ -30,7 +30,7 @@ import vaufic_jax  # noqa: F401  (sets the XLA CPU flag before jax loads)
 import jax
 import mujoco
 import numpy as np
-from chatter import candidates, env_row  # experiments/chatter.py: the same row and gains
+from chatter import candidates, env_row  # chatter.py, beside this script: the same row, gains
 from vaufic_jax.scenes import KINDS, surfaces
 
 from vaufic_jax import cli, controller, outputs, robot, rollout

@@ -1,6 +1,7 @@
 """The "mujoco_analytic" pad's calibration: static compression and sliding chatter per variant.
 
-    python experiments/analytic_pad.py --out experiments/results/analytic_pad
+    python experiments/studies/analytic_pad/analytic_pad.py \\
+        --out experiments/studies/analytic_pad/results/default
 
 Each variant changes the scene model's pad pairs, which `contact.mujoco_analytic` keeps as
 they are: the depth scale s (timeconst / sqrt(s), solimp width / s: the same force at 1 / s
