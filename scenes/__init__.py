@@ -1,7 +1,7 @@
 """Scenes of unknown rigid 3D curvatures: the paper's surface and a parametric family."""
 
 from . import grid
-from .sampler import KINDS, MARGIN_M, sample_surfaces
+from .sampler import KINDS, MARGIN_M, sample_surfaces, stratified_kinds
 from .surfaces import (
     DEFAULT_LIMITS,
     HFIELD_SIZE,
@@ -76,6 +76,7 @@ __all__ = [
     "sinusoid",
     "stack",
     "step",
+    "stratified_kinds",
     "tilted_plane",
     "unstack",
     "validate",

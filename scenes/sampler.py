@@ -9,6 +9,12 @@ uniformly among those that keep the surface within [MARGIN_M, ELEVATION_M - MARG
 Deterministic given the key: sample i uses a numpy generator seeded by (key data, i), so it does
 not depend on n (the first m of n samples equal `sample_surfaces(key, m)`).
 
+Sampling by kind: `sample_surfaces(key, n_per_kind=m, kinds=...)` (or `stratified=True` with
+n) gives the kinds in turn, m of each; the j-th sample of a kind is seeded by (key data, the
+kind, j), so it does not depend on the other kinds asked for. In JAX:
+`stratified_batch_keys` then `sample_surfaces_batched(keys, kinds=..., kind=...)`, and
+`BatchConfig(stratify=True)` for a batched evaluation.
+
 `sample_surfaces_batched` is the same sampler in JAX for a whole batch at once (one key per
 sample, vectorised rejection, validation on the same grid in JAX); batched evaluation uses it.
 Its random stream is JAX's: it draws other samples than `sample_surfaces` from the same
@@ -164,30 +170,77 @@ def _key_entropy(key: jax.Array) -> list[int]:
     return [int(v) for v in data]
 
 
-def sample_surfaces(
-    key: jax.Array,
-    n: int,
-    *,
-    kinds: tuple[str, ...] | list[str] | None = None,
-    limits: SurfaceLimits = DEFAULT_LIMITS,
-    return_kinds: bool = False,
-) -> Surface | tuple[Surface, tuple[str, ...]]:
-    """n random surfaces (a batched `Surface`, fields (n,)) of the given kinds (default: all
-    `KINDS`), each verified against `limits` on the validation grid (rejection, deterministic
-    given `key`). With return_kinds, also the kind name of each sample."""
+def _check_kinds(
+    kinds: tuple[str, ...] | list[str] | None, distinct: bool = True
+) -> tuple[str, ...]:
+    """kinds as a tuple (None: `KINDS`). Random kinds may repeat a name (it is drawn more
+    often); stratified kinds must be distinct (a repeat would repeat its samples)."""
     kinds = KINDS if kinds is None else tuple(kinds)
     if not kinds:
         raise InvalidSurfaceError("kinds must not be empty")
     bad = [k for k in kinds if k not in KINDS]
     if bad:
         raise InvalidSurfaceError(f"unknown surface kinds {bad}; known: {KINDS}")
-    if int(n) < 1:
-        raise InvalidSurfaceError(f"n must be >= 1, got {n}")
+    if distinct and len(set(kinds)) != len(kinds):
+        raise InvalidSurfaceError(f"stratified kinds must be distinct, got {kinds}")
+    return kinds
+
+
+def _count(name: str, v: object) -> int:
+    if isinstance(v, bool) or not isinstance(v, int | np.integer) or v < 1:
+        raise InvalidSurfaceError(f"{name} must be an int >= 1, got {v!r}")
+    return int(v)
+
+
+def stratified_kinds(n: int, kinds: tuple[str, ...] | list[str] | None = None) -> tuple[str, ...]:
+    """The kind of each of n stratified samples: `kinds` (default `KINDS`) in turn, sample i
+    of kind kinds[i % len(kinds)], so the first m * len(kinds) samples hold m of each."""
+    kinds = _check_kinds(kinds)
+    return tuple(kinds[i % len(kinds)] for i in range(_count("n", n)))
+
+
+def sample_surfaces(
+    key: jax.Array,
+    n: int | None = None,
+    *,
+    kinds: tuple[str, ...] | list[str] | None = None,
+    n_per_kind: int | None = None,
+    stratified: bool = False,
+    limits: SurfaceLimits = DEFAULT_LIMITS,
+    return_kinds: bool = False,
+) -> Surface | tuple[Surface, tuple[str, ...]]:
+    """Random surfaces (a batched `Surface`, fields (n,)), each verified against `limits` on
+    the validation grid (rejection), deterministic given `key`.
+
+    kinds: the kinds drawn (default: all `KINDS`; distinct when stratified).
+    Random kinds (default): each sample's kind uniform among `kinds`; sample i depends on
+      (key, i) alone, so the first m of n samples equal `sample_surfaces(key, m)`.
+    stratified=True: sample i is of kind kinds[i % len(kinds)] (`stratified_kinds`), the
+      j-th of its kind (j = i // len(kinds)), drawn from (key, the kind, j) alone: the j-th
+      bump is the same whichever other kinds are asked for, in any order, and however many.
+    n_per_kind=m (instead of n): m of each kind, stratified (n = m len(kinds), in the order
+      above: kinds[0], kinds[1], ..., kinds[0], ...).
+    return_kinds: also the kind name of each sample (tuple of n str).
+    """
+    if (n is None) == (n_per_kind is None):
+        raise InvalidSurfaceError(f"give n or n_per_kind (one of them), got {n=}, {n_per_kind=}")
+    if not isinstance(stratified, bool):
+        raise InvalidSurfaceError(f"stratified must be a bool, got {stratified!r}")
+    stratified = stratified or n_per_kind is not None
+    kinds = _check_kinds(kinds, distinct=stratified)
+    if n_per_kind is not None:
+        n = _count("n_per_kind", n_per_kind) * len(kinds)
+    n = _count("n", n)
     entropy = _key_entropy(key)
     out, names = [], []
-    for i in range(int(n)):
-        rng = np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=(i,)))
-        kind = kinds[int(rng.integers(len(kinds)))]
+    for i in range(n):
+        if stratified:
+            kind = kinds[i % len(kinds)]
+            spawn = (1, KINDS.index(kind), i // len(kinds))  # (key, kind, j): 3 entries
+            rng = np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=spawn))
+        else:  # the original stream: (key, i), the kind its first draw
+            rng = np.random.default_rng(np.random.SeedSequence(entropy, spawn_key=(i,)))
+            kind = kinds[int(rng.integers(len(kinds)))]
         for _ in range(MAX_ATTEMPTS):
             s = _try_sample(kind, rng, limits)
             if s is not None:
@@ -371,10 +424,37 @@ def _attempt(key: jax.Array, kind: jax.Array, kinds: tuple[str, ...], limits: Su
     return v, valid
 
 
+def stratified_batch_keys(
+    key: jax.Array,
+    n: int | None = None,
+    *,
+    n_per_kind: int | None = None,
+    kinds: tuple[str, ...] | list[str] | None = None,
+) -> tuple[jax.Array, jax.Array]:
+    """(keys (n, 2) uint32, kind (n,) int32 index into `kinds`) of n stratified samples for
+    `sample_surfaces_batched(keys, kinds=kinds, kind=kind)`: sample i of kind kinds[i % K]
+    (K = len(kinds), distinct; default `KINDS`), the j-th of its kind (j = i // K), its key
+    fold_in(fold_in(key, KINDS.index(kind)), j), so that the j-th sample of a kind depends on
+    (key, kind, j) alone. n_per_kind=m instead of n: n = m K. key: a raw (2,) uint32 key
+    (`jax.random.PRNGKey`)."""
+    if (n is None) == (n_per_kind is None):
+        raise InvalidSurfaceError(f"give n or n_per_kind (one of them), got {n=}, {n_per_kind=}")
+    kinds = _check_kinds(kinds)
+    n = _count("n", n) if n_per_kind is None else _count("n_per_kind", n_per_kind) * len(kinds)
+    i = np.arange(n)
+    kind = i % len(kinds)
+    global_kind = np.asarray([KINDS.index(k) for k in kinds])[kind]
+    fold = jax.vmap(lambda c, j: jax.random.fold_in(jax.random.fold_in(key, c), j))
+    return fold(jnp.asarray(global_kind), jnp.asarray(i // len(kinds))), jnp.asarray(
+        kind, jnp.int32
+    )
+
+
 def sample_surfaces_batched(
     keys: jax.Array,
     *,
     kinds: tuple[str, ...] | list[str] | None = None,
+    kind: jax.Array | None = None,
     limits: SurfaceLimits = DEFAULT_LIMITS,
     max_attempts: int = MAX_ATTEMPTS_BATCHED,
 ) -> tuple[Surface, jax.Array, jax.Array, jax.Array]:
@@ -382,10 +462,12 @@ def sample_surfaces_batched(
 
     keys: (n, 2) uint32, one per environment. Returns (surfaces with fields (n,), kind (n,)
     int32 index into `kinds`, valid (n,) bool, attempts (n,) int32: the attempt that gave it,
-    1-based). The kind is drawn from fold_in(key, 0), uniformly among `kinds` (default
-    `KINDS`); the shape parameters and the offset as in `sample_surfaces`, validated against
-    `limits` on the validation grid (`grid_stats`) and `parameters_ok`, in JAX. valid False:
-    no attempt of max_attempts passed (the row keeps the last draw; flag it).
+    1-based). kind None: each kind drawn from fold_in(key, 0), uniformly among `kinds`
+    (default `KINDS`); kind (n,) int32 index into `kinds`: those kinds (sampling by kind:
+    `stratified_batch_keys`, or `jnp.arange(n) % len(kinds)`). The shape parameters and the
+    offset as in `sample_surfaces`, validated against `limits` on the validation grid
+    (`grid_stats`) and `parameters_ok`, in JAX. valid False: no attempt of max_attempts
+    passed (the row keeps the last draw; flag it).
     """
     kinds = KINDS if kinds is None else tuple(kinds)
     if not kinds or any(k not in KINDS for k in kinds):
@@ -394,9 +476,22 @@ def sample_surfaces_batched(
         raise InvalidSurfaceError(f"max_attempts must be an int >= 1, got {max_attempts!r}")
     keys = jnp.asarray(keys)
     n = keys.shape[0]
-    kind = jax.vmap(lambda k: jax.random.randint(jax.random.fold_in(k, 0), (), 0, len(kinds)))(
-        keys
-    ).astype(jnp.int32)
+    if kind is None:
+        kind = jax.vmap(lambda k: jax.random.randint(jax.random.fold_in(k, 0), (), 0, len(kinds)))(
+            keys
+        ).astype(jnp.int32)
+    else:
+        if jnp.shape(kind) != (n,):
+            raise InvalidSurfaceError(f"kind must have shape ({n},), got {jnp.shape(kind)}")
+        if not isinstance(kind, jax.core.Tracer):
+            k_np = np.asarray(kind)
+            if not np.issubdtype(k_np.dtype, np.integer) or np.any(
+                (k_np < 0) | (k_np >= len(kinds))
+            ):
+                raise InvalidSurfaceError(
+                    f"kind must be int indices in [0, {len(kinds)}) into kinds, got {k_np}"
+                )
+        kind = jnp.asarray(kind, jnp.int32)
     attempt_keys = jax.vmap(lambda k: jax.random.fold_in(k, 1))(keys)
     draw = jax.vmap(lambda k, c: _attempt(k, c, kinds, limits))
 

@@ -110,7 +110,7 @@ def _diff(a: dict, b: dict, rtol: float = 0.0, atol: float = 0.0, skip=(), peak_
         dict(duration_s=0.0), dict(duration_s=float("nan")), dict(record_every=7),
         dict(record_every=0), dict(duration_s=0.01), dict(pipeline_depth=0),
         dict(params="table1"), dict(options=None), dict(contact="rigid"),
-        dict(smooth_contact=None),
+        dict(smooth_contact=None), dict(stratify=1),
     ],
 )  # fmt: skip
 def test_bad_settings_raise_domain_errors_before_any_compile(change):

@@ -123,6 +123,51 @@ def test_sampler_rejects_like_the_limits():
     assert not np.asarray(ok).any() and (np.asarray(used) == 3).all()
 
 
+def test_batched_sampler_by_kind():
+    """Sampling by kind in JAX: `stratified_batch_keys` gives m of each kind in turn, each
+    sample from (key, kind, j) alone (the j-th bump is the same with other kinds asked for),
+    valid and of its kind; `kind=` is refused out of range."""
+    kinds = ("bump", "step", "saddle")
+    key = jax.random.PRNGKey(SEED)
+    keys, kind = sampler.stratified_batch_keys(key, n_per_kind=2, kinds=kinds)
+    np.testing.assert_array_equal(kind, [0, 1, 2, 0, 1, 2])
+    draw = jax.jit(sampler.sample_surfaces_batched, static_argnames=("kinds",))
+    s, k_out, ok, _ = jax.device_get(draw(keys, kinds=kinds, kind=kind))
+    np.testing.assert_array_equal(k_out, kind)
+    assert ok.all()
+    assert np.all(s.bump_amp_m[[0, 3]] > 0) and np.all(s.step_height_m[[1, 4]] > 0)
+    assert np.all(s.saddle_coef_1pm[[2, 5]] != 0) and np.all(s.bump_amp_m[[1, 2, 4, 5]] == 0)
+    for si in surfaces.unstack(s):
+        surfaces.validate(si)
+    # the steps asked for alone get the same keys (a surface depends on its key and kind
+    # alone: test_sampled_surface_depends_on_its_key_alone)
+    keys_b, kind_b = sampler.stratified_batch_keys(key, 2, kinds=("step",))
+    np.testing.assert_array_equal(keys_b, np.asarray(keys)[[1, 4]])
+    np.testing.assert_array_equal(kind_b, [0, 0])
+    with pytest.raises(surfaces.InvalidSurfaceError, match="kind must be int indices"):
+        sampler.sample_surfaces_batched(keys, kinds=kinds, kind=jnp.full(6, 3, jnp.int32))
+    with pytest.raises(surfaces.InvalidSurfaceError, match="kind must have shape"):
+        sampler.sample_surfaces_batched(keys, kinds=kinds, kind=jnp.zeros(5, jnp.int32))
+
+
+@pytest.mark.slow
+def test_make_envs_stratified_kinds(model):
+    """BatchConfig(stratify=True)'s path: environment i is of kind kinds[i % len(kinds)];
+    its surface still depends on (seed, i) alone (another batch of indices draws it again)."""
+    kinds = ("flat", "bump", "saddle")
+    prep = jax.jit(
+        lambda idx: E.make_envs(model, jnp.uint32(SEED), idx, kinds=kinds, stratify=True)
+    )
+    envs = jax.device_get(prep(jnp.arange(6)))
+    want = [KINDS.index(kinds[i % 3]) for i in range(6)]
+    np.testing.assert_array_equal(envs.kind, want)
+    assert np.all(envs.surface.bump_amp_m[[1, 4]] > 0)
+    assert np.all(envs.surface.saddle_coef_1pm[[2, 5]] != 0)
+    sub = jax.device_get(prep(jnp.asarray([4, 1, 3, 0, 2, 5])))
+    for a, b in zip(jax.tree.leaves(sub.surface), jax.tree.leaves(envs.surface), strict=True):
+        np.testing.assert_array_equal(a, b[[4, 1, 3, 0, 2, 5]])
+
+
 # ------------------------------------------------------------------------------ environments
 
 

@@ -307,6 +307,67 @@ def test_sampler_deterministic_and_seed_dependent(sampled):
     assert np.all(np.asarray(dips.bump_amp_m) < 0)
 
 
+def _leaves(batch, pick=None):
+    return [np.asarray(a) if pick is None else np.asarray(a)[pick] for a in jax.tree.leaves(batch)]
+
+
+def test_sampler_by_kind_n_per_kind_and_deterministic():
+    """n_per_kind=m gives m of each kind in turn; the j-th sample of a kind depends on (key,
+    kind, j) alone: the same whatever other kinds are asked for, their order, or m."""
+    key = jax.random.key(SEED)
+    kinds = ("bump", "step", "saddle")
+    batch, names = sc.sample_surfaces(key, n_per_kind=3, kinds=kinds, return_kinds=True)
+    assert batch.batch_shape == (9,) and names == kinds * 3
+    assert names == sc.sampler.stratified_kinds(9, kinds)
+    bump = np.asarray(batch.bump_amp_m)[[0, 3, 6]]
+    assert np.all(bump > 0) and np.all(np.asarray(batch.step_height_m)[[1, 4, 7]] > 0)
+    assert np.all(np.asarray(batch.saddle_coef_1pm)[[2, 5, 8]] != 0)
+    for s in sc.unstack(batch):
+        sc.validate(s)
+    again = sc.sample_surfaces(key, n_per_kind=3, kinds=kinds)
+    for a, b in zip(_leaves(again), _leaves(batch), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # the bumps alone, two of them: the first two bumps above, bit for bit
+    bumps = sc.sample_surfaces(key, n_per_kind=2, kinds=("bump",))
+    for a, b in zip(_leaves(bumps), _leaves(batch, [0, 3]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # another order of the kinds: the same samples per kind
+    other = sc.sample_surfaces(key, n_per_kind=3, kinds=("saddle", "bump", "step"))
+    for a, b in zip(_leaves(other, [1, 4, 7]), _leaves(batch, [0, 3, 6]), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # stratified with an n that is not a multiple: the prefix of the n_per_kind samples
+    five, names5 = sc.sample_surfaces(key, 5, kinds=kinds, stratified=True, return_kinds=True)
+    assert names5 == names[:5]
+    for a, b in zip(_leaves(five), _leaves(batch, slice(0, 5)), strict=True):
+        np.testing.assert_array_equal(a, b)
+    # another key, other samples
+    new = sc.sample_surfaces(jax.random.key(SEED + 1), n_per_kind=3, kinds=kinds)
+    assert any(np.any(a != b) for a, b in zip(_leaves(new), _leaves(batch), strict=True))
+
+
+def test_sampler_random_kinds_unchanged_and_by_kind_errors(sampled):
+    """The random-kind stream is the one it was (sample i from (key, i), its kind the first
+    draw): the 44-sample fixture's kinds, pinned for this seed."""
+    kinds = sampled[2]
+    # the kinds the sampler drew for this seed before sampling by kind existed (the samples
+    # were checked bit for bit against that code when it was added)
+    assert kinds[:12] == (
+        "dip", "cylinder_concave", "step", "bump", "flat", "mixed", "bump", "tilted_plane",
+        "step", "tilted_plane", "cylinder_convex", "bump",
+    )  # fmt: skip
+    with pytest.raises(sc.InvalidSurfaceError, match="give n or n_per_kind"):
+        sc.sample_surfaces(jax.random.key(0), 3, n_per_kind=2)
+    with pytest.raises(sc.InvalidSurfaceError, match="give n or n_per_kind"):
+        sc.sample_surfaces(jax.random.key(0))
+    with pytest.raises(sc.InvalidSurfaceError, match="n_per_kind must be an int >= 1"):
+        sc.sample_surfaces(jax.random.key(0), n_per_kind=0)
+    with pytest.raises(sc.InvalidSurfaceError, match="distinct"):
+        sc.sample_surfaces(jax.random.key(0), n_per_kind=1, kinds=("flat", "flat"))
+    # random kinds may repeat a name (drawn more often), as before
+    twice = sc.sample_surfaces(jax.random.key(0), 2, kinds=("flat", "flat"))
+    assert twice.batch_shape == (2,)
+
+
 def test_sampler_obeys_limits(sampled, fns):
     _, batch, _ = sampled
     lim = sc.DEFAULT_LIMITS

@@ -127,6 +127,9 @@ class BatchConfig:
     devices: None (all of `jax.devices()`), an int k (the first k) or a sequence of devices;
       each chunk is sharded over them along its batch axis.
     kinds: surface kinds drawn, uniformly (default: all `scenes.KINDS`).
+    stratify: sampling by kind: environment i is of kind kinds[i % len(kinds)], so n =
+      m len(kinds) holds m of each (its surface still drawn from (seed, i) alone); False
+      (default): each environment's kind drawn at random from its key.
     start_jitter: jitter of the start pose around the paper's.
     observer_noise_nm: joint torque sensor noise std (N m), the same for all environments
       (the noise sequence is per environment: its key).
@@ -150,6 +153,7 @@ class BatchConfig:
     chunk_size: int | None = None
     devices: int | Sequence[jax.Device] | None = None
     kinds: tuple[str, ...] = KINDS
+    stratify: bool = False
     start_jitter: StartJitter = StartJitter()
     observer_noise_nm: float = DEFAULT_OBSERVER_NOISE_NM
     resample_attempts: int = 0
@@ -190,6 +194,8 @@ class BatchConfig:
         kinds = tuple(self.kinds)
         if not kinds or any(k not in KINDS for k in kinds) or len(set(kinds)) != len(kinds):
             raise BatchConfigError(f"kinds must be distinct names from {KINDS}, got {kinds}")
+        if not isinstance(self.stratify, bool):
+            raise BatchConfigError(f"stratify must be a bool, got {self.stratify!r}")
         if not isinstance(self.smooth_contact, SmoothContactParams):
             raise BatchConfigError(
                 f"smooth_contact must be SmoothContactParams: {self.smooth_contact!r}"
@@ -279,7 +285,8 @@ class BatchConfig:
             options=repr(self.options), params_default=self.params is None,
             params=params_to_json(self.controller_params()),
             chunk_size=self.rounded_chunk(), devices=[str(x) for x in self.resolved_devices()],
-            kinds=list(self.kinds), start_jitter=dataclasses.asdict(self.start_jitter),
+            kinds=list(self.kinds), stratify=self.stratify,
+            start_jitter=dataclasses.asdict(self.start_jitter),
             observer_noise_nm=float(self.observer_noise_nm),
             resample_attempts=int(self.resample_attempts),
             criteria=dataclasses.asdict(self.criteria), pipeline_depth=int(self.pipeline_depth),

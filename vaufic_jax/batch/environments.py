@@ -269,6 +269,7 @@ def make_envs(
     indices: jax.Array,
     *,
     kinds: tuple[str, ...] = KINDS,
+    stratify: bool = False,
     start_jitter: StartJitter | None = None,
     resample_attempts: int = 0,
     max_surface_attempts: int = MAX_ATTEMPTS_BATCHED,
@@ -276,18 +277,20 @@ def make_envs(
     smooth_contact: SmoothContactParams = DEFAULT_SMOOTH,
 ) -> EnvBatch:
     """Environments `indices` (n,) of `seed` (module doc), batched and jittable (seed and
-    indices may be traced; kinds, jitter and resample_attempts are static; jitter None: the
-    default `StartJitter()`)."""
+    indices may be traced; kinds, stratify, jitter and resample_attempts are static; jitter
+    None: the default `StartJitter()`). stratify: environment i is of kind
+    kinds[i % len(kinds)] (sampling by kind) instead of a kind drawn from its key."""
     start_jitter = StartJitter() if start_jitter is None else start_jitter
     indices = jnp.asarray(indices, jnp.int32)
     kind_table = jnp.asarray([KINDS.index(k) for k in kinds], jnp.int32)
+    given_kind = (indices % len(kinds)).astype(jnp.int32) if stratify else None
     k_surf = stream_keys(seed, indices, STREAM_SURFACE)
     k_start = stream_keys(seed, indices, STREAM_START)
     k_roll = stream_keys(seed, indices, STREAM_ROLLOUT)
 
     def attempt(r: jax.Array) -> EnvBatch:
         s, kind, ok, used = sample_surfaces_batched(
-            _redraw(k_surf, r), kinds=kinds, max_attempts=max_surface_attempts
+            _redraw(k_surf, r), kinds=kinds, kind=given_kind, max_attempts=max_surface_attempts
         )
         starts = jittered_starts(_redraw(k_start, r), start_jitter)
         lift = None

@@ -87,15 +87,16 @@ def shardings(devices: tuple[jax.Device, ...]) -> tuple[NamedSharding, NamedShar
 
 def _prepare_program(cache: ProgramCache, config: BatchConfig, size: int):
     devices = config.resolved_devices()
-    key = ("prepare", tuple(config.kinds), config.start_jitter, config.resample_attempts,
-           config.contact, config.smooth_contact, devices, size)  # fmt: skip
+    key = ("prepare", tuple(config.kinds), config.stratify, config.start_jitter,
+           config.resample_attempts, config.contact, config.smooth_contact, devices, size)  # fmt: skip
     m = cache.model()
     batch, repl = shardings(devices)
 
     def prepare(seed, indices):
         return environments.make_envs(
-            m, seed, indices, kinds=tuple(config.kinds), start_jitter=config.start_jitter,
-            resample_attempts=config.resample_attempts, contact=config.contact,
+            m, seed, indices, kinds=tuple(config.kinds), stratify=config.stratify,
+            start_jitter=config.start_jitter, resample_attempts=config.resample_attempts,
+            contact=config.contact,
             smooth_contact=config.smooth_contact,
         )  # fmt: skip
 
