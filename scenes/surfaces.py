@@ -40,6 +40,7 @@ path. `hfield_data` clips to [0, 1] only to remove that rounding; no other clipp
 
 import dataclasses
 import math
+from collections.abc import Sequence
 from typing import NamedTuple
 
 import jax
@@ -742,5 +743,43 @@ def stack(surfaces: list[Surface] | tuple[Surface, ...]) -> Surface:
 
 def unstack(s: Surface) -> list[Surface]:
     """The single surfaces of a batch (inverse of `stack`)."""
+    if len(s.batch_shape) != 1:
+        raise InvalidSurfaceError(f"unstack takes a batch (fields (n,)), got {s.batch_shape}")
     (n,) = s.batch_shape
     return [jax.tree.map(lambda a, i=i: a[i], s) for i in range(n)]
+
+
+def _is_batch(s: object) -> bool:
+    return isinstance(s, Surface) and len(s.batch_shape) == 1
+
+
+def as_batch(surfaces: Surface | Sequence[Surface], where: str = "surfaces") -> Surface:
+    """Several surfaces as one stacked `Surface` (fields (n,)): a list or tuple of single
+    surfaces is stacked (`stack`), a stacked Surface is returned as it is. For the functions
+    that take several surfaces (`experiment.run_batch`, `batch.envs_from_surfaces`), so a
+    list and its stack give the same result. Raises InvalidSurfaceError naming `where` for
+    a single unstacked surface, an empty list, or anything else."""
+    if _is_batch(surfaces):
+        return surfaces
+    return stack(as_list(surfaces, where))
+
+
+def as_list(surfaces: Surface | Sequence[Surface], where: str = "surfaces") -> list[Surface]:
+    """Several surfaces as a list of single surfaces (`unstack` of a stacked Surface; a
+    list or tuple of single surfaces as it is). Errors as `as_batch`."""
+    if _is_batch(surfaces):
+        return unstack(surfaces)
+    if isinstance(surfaces, Surface):
+        raise InvalidSurfaceError(
+            f"{where} takes several surfaces: a list of Surface or one stacked Surface (fields "
+            f"(n,), `scenes.stack`), got a single surface (batch shape {surfaces.batch_shape})"
+        )
+    if not isinstance(surfaces, list | tuple) or not surfaces:
+        raise InvalidSurfaceError(
+            f"{where} takes a non-empty list of Surface or a stacked Surface, got "
+            f"{type(surfaces).__name__}"
+        )
+    bad = [i for i, x in enumerate(surfaces) if not isinstance(x, Surface) or x.batch_shape]
+    if bad:
+        raise InvalidSurfaceError(f"{where}: items {bad} are not single (unstacked) surfaces")
+    return list(surfaces)

@@ -147,8 +147,18 @@ def run(
     return fn(params, scene, policy, key), cm, None
 
 
+def scene_batch(
+    surface_list: surfaces.Surface | list[surfaces.Surface], start: StartPose = StartPose()
+) -> Scene:
+    """`make_scene` for each of several surfaces (a list or a stacked Surface), stacked: a
+    `Scene` with leading axis n (q0 (n, 7) rad)."""
+    singles = surfaces.as_list(surface_list, "experiment.run_batch")
+    scenes = [make_scene(model_for(s), s, start) for s in singles]
+    return jax.tree.map(lambda *a: jnp.stack(a), *scenes)
+
+
 def run_batch(
-    surface_list: list[surfaces.Surface],
+    surface_list: surfaces.Surface | list[surfaces.Surface],
     *,
     params=None,
     options: ControllerOptions | None = None,
@@ -160,8 +170,13 @@ def run_batch(
     policy=None,
 ):
     """The experiment on several surfaces in one vmapped rollout; returns the batched
-    trajectory (leading axis: surface). policy: one `policy.WipingPolicy` for all (default:
-    the paper's)."""
+    `Trajectory` (leading axis: surface, (n, n_rec, ...); `metrics.batch_metrics` reads it).
+
+    surface_list: a list of single surfaces or one stacked `Surface` (fields (n,), e.g.
+      `scenes.sample_surfaces`): the same result (`surfaces.as_list`). Environment i gets
+      noise key i of `jax.random.split(PRNGKey(seed), n)` and its own start configuration
+      (IK to `start` above its surface).
+    policy: one `policy.WipingPolicy` for all (default: the paper's)."""
     from vaufic_jax import controller, rollout
     from vaufic_jax.policy import paper_policy
 
@@ -169,9 +184,8 @@ def run_batch(
     controller.require_params(params, "experiment.run_batch(params=...)")
     policy = paper_policy() if policy is None else policy
     options = ControllerOptions() if options is None else options
-    scenes = [make_scene(model_for(s), s, start) for s in surface_list]
-    batch = jax.tree.map(lambda *a: jnp.stack(a), *scenes)
-    keys = jax.random.split(jax.random.PRNGKey(seed), len(surface_list))
+    batch = scene_batch(surface_list, start)
+    keys = jax.random.split(jax.random.PRNGKey(seed), batch.q0.shape[0])
     m = rollout.put_model(robot.load_model())
     config = rollout.LoopConfig(
         duration_s=duration_s, vision=vision, options=options, contact=contact

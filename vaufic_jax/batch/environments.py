@@ -325,7 +325,7 @@ def make_envs(
 
 def envs_from_surfaces(
     m: mjx.Model,
-    surface: Surface,
+    surface: Surface | list[Surface],
     starts: list[experiment.StartPose] | experiment.StartPose,
     keys: jax.Array | np.ndarray,
     *,
@@ -334,9 +334,11 @@ def envs_from_surfaces(
     contact: str = DEFAULT_CONTACT,
     smooth_contact: SmoothContactParams = DEFAULT_SMOOTH,
 ) -> EnvBatch:
-    """Environments from given surfaces (fields (n,), e.g. `scenes.stack` of the paper's
-    family) and start poses (one for all or one per surface), with rollout keys (n, 2):
-    for evaluating chosen scenes through the same batched path (`evaluate_envs`)."""
+    """Environments from given surfaces (a stacked Surface with fields (n,), e.g.
+    `scenes.stack` of the paper's family, or a list of them: the same environments) and
+    start poses (one for all or one per surface), with rollout keys (n, 2): for evaluating
+    chosen scenes through the same batched path (`evaluate_envs`)."""
+    surface = surfaces.as_batch(surface, "envs_from_surfaces")
     n = surface.batch_shape[0]
     starts = [starts] * n if isinstance(starts, experiment.StartPose) else list(starts)
     kinds = [kind] * n if isinstance(kind, str) else list(kind)
