@@ -49,3 +49,18 @@ def apply_cpu_flag() -> bool:
         return False
     os.environ["XLA_FLAGS"] = (flags + " " + CPU_FLAG).strip()
     return True
+
+
+def virtual_cpu_devices(argv: list[str]) -> None:
+    """For a command line's `--devices K`: append --xla_force_host_platform_device_count=K to
+    ``XLA_FLAGS`` (K virtual CPU devices, so a CPU-only machine shards over K), unless the
+    user set the count. Must run before jax is imported."""
+    k = None
+    for i, a in enumerate(argv):
+        if a == "--devices" and i + 1 < len(argv):
+            k = argv[i + 1]
+        elif a.startswith("--devices="):
+            k = a.split("=", 1)[1]
+    flags = os.environ.get("XLA_FLAGS", "")
+    if k and k.isdigit() and "xla_force_host_platform_device_count" not in flags:
+        os.environ["XLA_FLAGS"] = f"{flags} --xla_force_host_platform_device_count={k}".strip()

@@ -885,12 +885,8 @@ def test_cmaes_real_loop_end_to_end(tmp_path: pathlib.Path):
 
 
 def test_optimize_gains_quick_defaults_and_overrides():
-    import importlib.util
+    from vaufic_jax.commands import tune as mod
 
-    path = pathlib.Path(__file__).resolve().parents[2] / "tuning" / "optimize_gains.py"
-    spec = importlib.util.spec_from_file_location("optimize_gains", path)
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
     cfg, _ = mod.parse_config(["--out", "/tmp/x", "--quick", "--steps", "7"])
     assert (cfg.n_train, cfg.duration_s, cfg.n_heldout, cfg.steps) == (2, 3.0, 2, 7)
     cfg, _ = mod.parse_config(

@@ -8,7 +8,6 @@ import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
 
 # isort: split
 import dataclasses
-import importlib.util
 import json
 import os
 import pathlib
@@ -26,12 +25,9 @@ BASE = ["--n-train", "2", "--n-heldout", "0", "--steps", "2"]
 
 
 def _script():
-    spec = importlib.util.spec_from_file_location(
-        "optimize_gains", ROOT / "tuning" / "optimize_gains.py"
-    )
-    mod = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(mod)
-    return mod
+    from vaufic_jax.commands import tune
+
+    return tune
 
 
 def _quadratic(theta, scene, key):

@@ -39,12 +39,23 @@ class TunerConfig:
       the force PI's (`FORCE_NAMES`) by default: without K_p, K_i the settled force error
       cannot fall (measured: README, "Tuning the gains").
 
+    method: "adam" (gradients through the loop) or "cmaes" (evosax, the population vmapped).
     steps: adam steps (each an evaluation of the batch's loss and gradient, accepted or
       not: `adam.py`), or CMA-ES generations (method="cmaes").
+    n_train: training curvatures (stratified: one of each surface kind at 11).
+    train_seed: the seed the training curvatures are drawn from.
+    duration_s: simulated s per training rollout (the evaluation's 20 s by default).
+    learning_rate: adam's step in log space (0.1: ~10 % per step at most).
     lr_decay: adam's step size decays (cosine) from learning_rate to lr_decay x it over
       lr_decay_steps accepted steps, then stays (1: constant).
     backtrack: adam halves a step that fails a curvature or raises the loss, up to this
       many times, then stops (None: accept every step).
+    aggregate: how per-curvature gradients combine (`gradients.combine`).
+    clip_factor: aggregate="clip": the per-curvature clip, x the batch median norm (None: off).
+    temperature: the smooth law's switch width (`controller.Smoothing`).
+    vision: the loop's vision mode in training and evaluation (`vision.modes`).
+    eval_contact: the held-out evaluation's contact model (None: the loop's default, "smooth").
+    checkpoint: `jax.checkpoint` around each loop step in the backward pass (less memory).
     stratify: the training and held-out curvatures cycle through the surface kinds
       (`problem.scenes_from_seed`), so n_heldout >= 11 holds every kind; False: kinds drawn
       at random (as before 2026-12-15, when 8 held-out curvatures held no step).
@@ -72,6 +83,8 @@ class TunerConfig:
       `ControllerOptions.damp_velocity_error`, outside the paper (docs/contact.md); the
       held-out Table I runs with it too, so the run's changes are against Table I under the
       same law.
+    n_heldout, heldout_seed, eval_duration_s: the held-out set (size, seed, simulated s per
+      rollout), evaluated with the exact law, Table I against the tuned gains.
     start: where the search starts, {name: value} for some of `names` (the rest at Table I;
       None: Table I), e.g. another run's tuned gains (`--start FILE`): adam's first point,
       CMA-ES's initial mean. The relative loss stays relative to Table I.

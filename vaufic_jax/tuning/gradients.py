@@ -80,14 +80,23 @@ DEFAULT_TRUNCATE_S = 3.0  # the `truncated` estimator's window when none is give
 
 @dataclasses.dataclass(frozen=True)
 class EstimatorConfig:
-    """How a gradient is estimated (module docstring); static."""
+    """How a gradient is estimated (module docstring); static.
+
+    name: the estimator (`ESTIMATORS`).
+    samples: K perturbed copies of theta (the sampled estimators).
+    sigma: their perturbation std in log space (0.05: 5 % per parameter).
+    bias_tol: alpha_order: gamma as a fraction of |zeroth-order mean|.
+    confidence: alpha_order: 1 - delta of the Bernstein bound.
+    autodiff: how a first-order gradient is taken, reverse or forward mode (jacfwd); auto:
+      forward on a GPU or for at most FORWARD_MAX_PARAMS_CPU parameters (`resolve_autodiff`).
+    """
 
     name: str = "first_order"
-    samples: int = 4  # K perturbed copies of theta (the sampled estimators)
-    sigma: float = 0.05  # perturbation std in log space (5 % per parameter)
-    bias_tol: float = 0.5  # alpha_order: gamma as a fraction of |zeroth-order mean|
-    confidence: float = 0.95  # alpha_order: 1 - delta of the Bernstein bound
-    autodiff: str = "auto"  # how a first-order gradient is taken (`resolve_autodiff`)
+    samples: int = 4
+    sigma: float = 0.05
+    bias_tol: float = 0.5
+    confidence: float = 0.95
+    autodiff: str = "auto"
 
     def __post_init__(self) -> None:
         self.validate()  # built valid
