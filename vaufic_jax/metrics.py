@@ -9,12 +9,35 @@ first contact on (sampled at the trajectory's record rate). Force: the measured 
 the desired 15 N shaped by rho_frc (paper Fig. 3c). Both over the whole run, as the paper
 reports them, and also over the samples in contact. Alignment: angle between the tool axis
 (ee z) and the true surface normal (into the surface) while in contact.
+
+One environment or a batch: `trajectory_metrics` and `trajectory_metrics_jax` take one
+environment's `Trajectory` (leading time axis); a batched one (batch axes before time, as
+`jax.vmap` of `rollout` or `experiment.run_batch` return it) goes to `batch_metrics` (a
+list of the dicts), `batch_flat_metrics` ({name: array of the batch shape}) or
+`batch_metrics_jax` (jitted, on the device). Which it is is read from `failed`, the one
+field without a time axis: shape () for one environment, the batch shape otherwise.
+
+Degenerate windows. The start is neither in contact nor aligned, and rho_align starts at 0
+(Table I's rho_align(0)). While rho_align is at or below `realign_rho` the law re-aligns:
+it resets the desired translation p_0_d to the actual p_0_ee every step
+(`controller.realign`), so over those first seconds the motion error is zero by
+construction, whatever the gains. The whole-run motion metrics (`motion_mae_*`,
+`motion_rmse_*`) average those zeros in, and so does the `_in_contact` form for the contact
+samples before alignment: they measure the time spent re-aligning as much as the tracking.
+The tracking itself is `motion_*_after_align_*`: from when rho_align first reaches
+`aligned_rho` (0.99) on (`rho_align_full_at_s`; nan if it never does). The force metrics
+have the same kind of window: `*_settled_*` from `settle_s` after the first contact, past
+the impact. Both windows are keyword arguments of every function here.
 """
 
+import math
 from typing import Any
 
+import jax
 import jax.numpy as jnp
 import numpy as np
+
+from vaufic_jax.errors import Error
 
 PAPER: dict[str, Any] = {
     "motion_mae_mm": [9.0, 8.0, 4.0],
@@ -30,6 +53,34 @@ PAPER: dict[str, Any] = {
 
 
 SETTLE_S = 0.5  # s after the first contact: the impact window
+ALIGNED_RHO = 0.99  # rho_align from which the robot counts as aligned (the after-align window)
+
+
+class MetricsInputError(Error, ValueError):
+    """A trajectory of the wrong form (a batch where one environment is expected, or the
+    reverse) or a window setting out of range."""
+
+
+def _batch_shape(traj: Any) -> tuple[int, ...]:
+    """The batch shape of a `Trajectory`: `failed`'s (it has no time axis)."""
+    return tuple(np.shape(traj.failed))
+
+
+def _check_windows(settle_s: float, aligned_rho: float) -> None:
+    if not (isinstance(settle_s, int | float) and math.isfinite(settle_s) and settle_s >= 0):
+        raise MetricsInputError(f"settle_s must be a finite number >= 0 s, got {settle_s!r}")
+    if not (isinstance(aligned_rho, int | float) and 0 < aligned_rho <= 1):
+        raise MetricsInputError(f"aligned_rho must be in (0, 1], got {aligned_rho!r}")
+
+
+def _one(traj: Any, where: str) -> None:
+    shape = _batch_shape(traj)
+    if shape:
+        raise MetricsInputError(
+            f"{where} takes one environment's trajectory; this one has batch shape {shape} "
+            "(failed has no time axis): use batch_metrics / batch_flat_metrics / "
+            "batch_metrics_jax"
+        )
 
 
 def _angle_deg(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -44,17 +95,35 @@ def _mae_rmse(e: np.ndarray, axis: int = 0) -> tuple[np.ndarray, np.ndarray]:
     return np.mean(np.abs(e), axis=axis), np.sqrt(np.mean(e**2, axis=axis))
 
 
-def settled_mask(t_s: np.ndarray, in_contact: np.ndarray) -> np.ndarray:
-    """(n,) bool: the samples from SETTLE_S after the first contact on (none without one)."""
+def settled_mask(t_s: np.ndarray, in_contact: np.ndarray, settle_s: float = SETTLE_S) -> np.ndarray:
+    """(n,) bool: the samples from settle_s [s] after the first contact on (none without one);
+    t_s (n,) s, in_contact (n,) bool."""
     contact = np.asarray(in_contact).astype(bool)
     if not contact.any():
         return np.zeros(contact.shape, bool)
-    return t_s >= t_s[np.argmax(contact)] + SETTLE_S
+    return t_s >= t_s[np.argmax(contact)] + settle_s
 
 
-def trajectory_metrics(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
-    """Metrics of one environment's trajectory (arrays with leading time axis)."""
-    tr = {k: np.asarray(v) for k, v in vars(traj).items()}
+def trajectory_metrics(
+    traj: Any,
+    *,
+    force_axis: int = 2,
+    settle_s: float = SETTLE_S,
+    aligned_rho: float = ALIGNED_RHO,
+) -> dict[str, Any]:
+    """Metrics of one environment's trajectory (arrays with leading time axis (n_rec, ...)),
+    as a nested dict (lists per axis x, y, z; mm, N, J, deg, s). A batched trajectory
+    raises MetricsInputError naming `batch_metrics`.
+
+    settle_s [s]: the force's settled window starts this long after the first contact (the
+      impact window is the time before it). aligned_rho: the after-alignment motion window
+      starts where rho_align first reaches it. The whole-run and in-contact motion metrics
+      are degenerate over the re-alignment at the start (module docstring): the error is
+      zero there by construction; read `motion_*_after_align_mm` for the tracking.
+    """
+    _one(traj, "trajectory_metrics")
+    _check_windows(settle_s, aligned_rho)
+    tr = {k: np.asarray(v) for k, v in vars(traj).items() if k != "ledger"}
     contact = tr["in_contact"].astype(bool)
     first = int(np.argmax(contact)) if contact.any() else len(contact)
 
@@ -62,7 +131,7 @@ def trajectory_metrics(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
     mae, rmse = _mae_rmse(e_mm)
     mae_c, rmse_c = _mae_rmse(e_mm[contact])
     # After the start-up: from when rho_align first reaches 0.99 (full stiffness).
-    aligned = tr["rho_align"] >= 0.99
+    aligned = tr["rho_align"] >= aligned_rho
     t_aligned = float(tr["t_s"][np.argmax(aligned)]) if aligned.any() else None
     mae_a, rmse_a = _mae_rmse(e_mm[np.cumsum(aligned) > 0])
 
@@ -72,7 +141,7 @@ def trajectory_metrics(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
     fmae, frmse = _mae_rmse(f_err)
     fmae_c, frmse_c = _mae_rmse(f_err[contact])
     ftmae, ftrmse = _mae_rmse(f_err_true)
-    settled = settled_mask(tr["t_s"], contact)
+    settled = settled_mask(tr["t_s"], contact, settle_s)
     impact = (np.arange(len(contact)) >= first) & ~settled
     f_n_true = tr["f_true_ee"][:, force_axis]
 
@@ -270,11 +339,21 @@ def _min(x, axis=None):
     return jnp.where(jnp.any(jnp.isnan(x), axis=axis), jnp.nan, jnp.min(x, axis=axis))
 
 
-def trajectory_metrics_jax(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
+def trajectory_metrics_jax(
+    traj: Any,
+    *,
+    force_axis: int = 2,
+    settle_s: float = SETTLE_S,
+    aligned_rho: float = ALIGNED_RHO,
+) -> dict[str, Any]:
     """`flat_metrics(trajectory_metrics(traj))` in JAX for one environment's `Trajectory`
     (leading time axis): {METRIC_NAMES: () array} and "failed" (() bool). Jittable and
-    vmappable; the float dtype follows the trajectory's (float64 under x64). Same formulas,
-    with masks instead of boolean indexing: nan where the numpy version gives None or nan."""
+    vmappable (a batch: `batch_metrics_jax`); the float dtype follows the trajectory's
+    (float64 under x64). Same formulas, with masks instead of boolean indexing: nan where the
+    numpy version gives None or nan. settle_s, aligned_rho: the windows, static (as in
+    `trajectory_metrics`; the motion metrics' degenerate start: module docstring)."""
+    _one(traj, "trajectory_metrics_jax")
+    _check_windows(settle_s, aligned_rho)
     t = traj.t_s
     n = t.shape[0]
     contact = traj.in_contact.astype(bool)
@@ -286,7 +365,7 @@ def trajectory_metrics_jax(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
     ones = jnp.ones(n, bool)
     mae, rmse = _masked_mae_rmse(e_mm, ones)
     mae_c, rmse_c = _masked_mae_rmse(e_mm, contact)
-    aligned = traj.rho_align >= 0.99
+    aligned = traj.rho_align >= aligned_rho
     any_aligned = jnp.any(aligned)
     t_aligned = jnp.where(any_aligned, t[jnp.argmax(aligned)], nan)
     mae_a, rmse_a = _masked_mae_rmse(e_mm, jnp.cumsum(aligned) > 0)
@@ -298,7 +377,7 @@ def trajectory_metrics_jax(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
     fmae_c, frmse_c = _masked_mae_rmse(f_err, contact)
     ftmae, ftrmse = _masked_mae_rmse(f_err_true, ones)
     t_first = t[jnp.minimum(first, n - 1)]
-    settled = any_contact & (t >= t_first + SETTLE_S)
+    settled = any_contact & (t >= t_first + settle_s)
     impact = (jnp.arange(n) >= first) & ~settled
     f_n_true = traj.f_true_ee[:, force_axis]
     _, frmse_s = _masked_mae_rmse(f_err, settled)
@@ -353,3 +432,67 @@ def trajectory_metrics_jax(traj: Any, *, force_axis: int = 2) -> dict[str, Any]:
     out = {k: jnp.asarray(out[k], t.dtype) for k in METRIC_NAMES}
     out["failed"] = jnp.asarray(traj.failed, bool)
     return out
+
+
+# ----------------------------------------------------------------------------------------------
+# A batch of environments: batch axes before the time axis (`jax.vmap` of `rollout`,
+# `experiment.run_batch`), read from `failed`'s shape.
+
+
+def _slice(traj: Any, i: int) -> Any:
+    """Environment i along the first batch axis (every field, the ledger included)."""
+    return jax.tree.map(lambda a: a[i], traj)
+
+
+def batch_metrics(traj: Any, **kwargs: Any) -> list:
+    """`trajectory_metrics` of each environment of a batched `Trajectory` (batch shape (n,):
+    a list of n dicts; (n, m, ...): nested lists), equal to slicing by hand. kwargs: those of
+    `trajectory_metrics` (force_axis, settle_s, aligned_rho). One environment's trajectory
+    raises MetricsInputError naming `trajectory_metrics`."""
+    shape = _batch_shape(traj)
+    if not shape:
+        raise MetricsInputError(
+            "batch_metrics takes a batched trajectory (failed of shape (n,)); this is one "
+            "environment's: use trajectory_metrics"
+        )
+    traj = jax.tree.map(np.asarray, traj)  # one transfer, then numpy slices
+    if len(shape) == 1:
+        return [trajectory_metrics(_slice(traj, i), **kwargs) for i in range(shape[0])]
+    return [batch_metrics(_slice(traj, i), **kwargs) for i in range(shape[0])]
+
+
+def batch_flat_metrics(traj: Any, **kwargs: Any) -> dict[str, np.ndarray]:
+    """`flat_metrics` of each environment of a batched `Trajectory`, as {METRIC_NAMES and
+    "failed": array of the batch shape} (float64; failed bool): the numpy metrics, per
+    environment, exactly as slicing by hand gives them. kwargs as `trajectory_metrics`."""
+    shape = _batch_shape(traj)
+    if not shape:
+        raise MetricsInputError(
+            "batch_flat_metrics takes a batched trajectory (failed of shape (n,)); this is one "
+            "environment's: use flat_metrics(trajectory_metrics(traj))"
+        )
+    traj = jax.tree.map(np.asarray, traj)
+    rows = [
+        flat_metrics(trajectory_metrics(jax.tree.map(lambda a, ix=ix: a[ix], traj), **kwargs))
+        for ix in np.ndindex(*shape)
+    ]
+    return {
+        k: np.asarray([r[k] for r in rows], bool if k == "failed" else np.float64).reshape(shape)
+        for k in (*METRIC_NAMES, "failed")
+    }
+
+
+def batch_metrics_jax(traj: Any, **kwargs: Any) -> dict[str, jax.Array]:
+    """`trajectory_metrics_jax` vmapped over every batch axis of a batched `Trajectory`:
+    {METRIC_NAMES and "failed": array of the batch shape}, jittable (wrap in `jax.jit` with
+    the kwargs closed over). kwargs as `trajectory_metrics_jax`."""
+    shape = _batch_shape(traj)
+    if not shape:
+        raise MetricsInputError(
+            "batch_metrics_jax takes a batched trajectory (failed of shape (n,)); this is one "
+            "environment's: use trajectory_metrics_jax"
+        )
+    fn = lambda tr: trajectory_metrics_jax(tr, **kwargs)  # noqa: E731
+    for _ in shape:
+        fn = jax.vmap(fn)
+    return fn(traj)

@@ -275,3 +275,82 @@ def test_sliding_speed_is_the_circles_r_omega_in_a_tilted_ee_frame():
     speed = metrics.sliding_speed_m_s(p_0, R_0, t >= 0.5, dt)
     assert speed == pytest.approx(r * w, rel=1e-5)
     assert math.isnan(metrics.sliding_speed_m_s(p_0, R_0, np.zeros(t.size, bool), dt))
+
+
+# ------------------------------------------------------------------------- batches, windows
+
+
+def _same(a, b) -> bool:
+    """Nested dicts / lists of floats equal, nan equal to nan."""
+    if isinstance(a, dict):
+        return a.keys() == b.keys() and all(_same(a[k], b[k]) for k in a)
+    if isinstance(a, list):
+        return len(a) == len(b) and all(_same(x, y) for x, y in zip(a, b, strict=True))
+    if isinstance(a, float) and isinstance(b, float) and math.isnan(a) and math.isnan(b):
+        return True
+    return a == b
+
+
+def _batch(trs, shape=None):
+    fields = {k: np.stack([t[k] for t in trs]) for k in trs[0]}
+    if shape is not None:
+        fields = {k: v.reshape(shape + v.shape[1:]) for k, v in fields.items()}
+    return rollout.Trajectory(**fields)
+
+
+def test_batch_metrics_equal_the_per_environment_metrics():
+    """batch_metrics / batch_flat_metrics of a batched Trajectory (batch axis before time)
+    are the per-slice results exactly, for (n,) and (n, m) batches; batch_metrics_jax is the
+    vmapped device metrics; one environment and a batch are told apart by `failed`."""
+    trs = [synthetic(p, seed=20 + i) for i, p in enumerate(PATTERNS)] + [synthetic("all", 99)]
+    one = [rollout.Trajectory(**t) for t in trs]
+    with np.errstate(all="ignore"):
+        want = [metrics.trajectory_metrics(t) for t in one]
+        got = metrics.batch_metrics(_batch(trs))
+        assert _same(got, want)
+        flat = metrics.batch_flat_metrics(_batch(trs))
+        for i, w in enumerate(want):
+            assert _same({k: v[i].item() for k, v in flat.items()}, metrics.flat_metrics(w))
+        assert flat["failed"].dtype == bool and flat["force_mae_n"].shape == (6,)
+        nested = metrics.batch_metrics(_batch(trs, (2, 3)))
+        assert _same(nested, [want[:3], want[3:]])
+        flat2 = metrics.batch_flat_metrics(_batch(trs, (2, 3)))
+        np.testing.assert_array_equal(flat2["impact_peak_n"], flat["impact_peak_n"].reshape(2, 3))
+    dev = jax.device_get(jax.jit(metrics.batch_metrics_jax)(_batch(trs, (2, 3))))
+    ref = jax.device_get(jax.jit(jax.vmap(metrics.trajectory_metrics_jax))(_batch(trs)))
+    for k, v in ref.items():
+        np.testing.assert_array_equal(dev[k], v.reshape(2, 3), err_msg=k)
+    with pytest.raises(metrics.MetricsInputError, match=r"batch shape \(6,\).*batch_metrics"):
+        metrics.trajectory_metrics(_batch(trs))
+    with pytest.raises(metrics.MetricsInputError, match="use batch_metrics"):
+        metrics.trajectory_metrics_jax(_batch(trs))
+    with pytest.raises(metrics.MetricsInputError, match="use trajectory_metrics"):
+        metrics.batch_metrics(one[0])
+
+
+def test_windows_are_arguments():
+    """settle_s and aligned_rho move the settled and after-alignment windows (numpy and JAX
+    alike); the defaults are SETTLE_S and ALIGNED_RHO."""
+    tr = synthetic("random", seed=5, dtype=np.float64)
+    traj = rollout.Trajectory(**tr)
+    base = metrics.flat_metrics(metrics.trajectory_metrics(traj))
+    same = metrics.trajectory_metrics(traj, settle_s=metrics.SETTLE_S, aligned_rho=0.99)
+    assert _same(metrics.flat_metrics(same), base)
+    m = metrics.flat_metrics(metrics.trajectory_metrics(traj, settle_s=1.0, aligned_rho=0.5))
+    # by hand: after-align MAE x from the first rho_align >= 0.5; settled RMSE from 1 s on
+    start = int(np.argmax(tr["rho_align"] >= 0.5))
+    e_x = 1e3 * np.abs(tr["p_0_ee"][start:, 0] - tr["p_0_d"][start:, 0])
+    assert m["motion_mae_after_align_x_mm"] == pytest.approx(e_x.mean(), rel=1e-12)
+    assert m["rho_align_full_at_s"] == tr["t_s"][start]
+    c = tr["in_contact"]
+    settled = tr["t_s"] >= tr["t_s"][np.argmax(c)] + 1.0
+    f_err = tr["f_ext_ee"][:, 2] - tr["rho_frc"] * tr["f_d_ee"][:, 2]
+    assert m["force_rmse_settled_n"] == pytest.approx(np.sqrt(np.mean(f_err[settled] ** 2)))
+    with jax.enable_x64(True):
+        jt = rollout.Trajectory(**{k: jnp.asarray(v) for k, v in tr.items()})
+        fn = jax.jit(lambda t: metrics.trajectory_metrics_jax(t, settle_s=1.0, aligned_rho=0.5))
+        got = jax.device_get(fn(jt))
+    assert _compare(got, m, X64_RTOL, 0.0) == {}
+    for bad in (dict(settle_s=-1.0), dict(aligned_rho=0.0), dict(aligned_rho=1.5)):
+        with pytest.raises(metrics.MetricsInputError):
+            metrics.trajectory_metrics(traj, **bad)
