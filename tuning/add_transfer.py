@@ -8,7 +8,8 @@ evaluated on its held-out curvatures with the exact law, as `optimize_gains.py
 --transfer-contact C --transfer-reference C` would have done at the end of the run
 (`tuning.transfers`), and the entries are added to DIR/summary.json's "transfer" (an entry
 of the same name is replaced; the training record and the other entries are kept). Each
-added entry records the machine and the date it was measured on ("machine"). `tuning/front.py` then
+added entry records the machine and the date it was measured on ("machine") and its
+provenance (command, commit, dirty tree, machine, date: "provenance"). `tuning/front.py` then
 compares them with the rest.
 """
 
@@ -54,7 +55,8 @@ def main() -> None:
             ap.error(f"{path}: {e}")
         if not cfg.n_heldout:
             ap.error(f"{path}: the run has no held-out evaluation (n_heldout = 0)")
-    stamp = {**report.machine(), **outputs.commit()}  # where, when and from which code
+    # where, when and from which code; the provenance (command, commit, dirty, machine, date)
+    stamp = {**report.machine(), **outputs.commit()}, outputs.provenance()
     for run, (s, cfg, tuned) in runs.items():
         lock = outputs.FolderLock(run)  # no other writer of the run while it is updated
         lock.acquire()
@@ -70,7 +72,7 @@ def _add(run, s, cfg, tuned, contacts, reference, stamp) -> None:
     s = json.loads((run / "summary.json").read_text())
     added = tuning.transfers(cfg, controller.make_params(), tuned, contacts, reference)
     for name, entry in added.items():
-        s.setdefault("transfer", {})[name] = {**entry, "machine": stamp}
+        s.setdefault("transfer", {})[name] = {**entry, "machine": stamp[0], "provenance": stamp[1]}
         for k, g in entry["goals"].items():
             if isinstance(g, dict) and g["met"] is not None:
                 print(f"{run.name} {name} {k:26s} table1 {g['table1']:8.4g}  "

@@ -1,7 +1,8 @@
 """Checkpoints of a tuning run: DIR/params.json (readable) and DIR/state.npz (arrays).
 
 params.json: the step, the `TunerConfig`, the current physical and log parameters, the
-history. state.npz: theta/<name>, the tuner's state as flat leaves opt/0000.., the step.
+history, the provenance (command, commit, dirty tree, machine, date). state.npz:
+theta/<name>, the tuner's state as flat leaves opt/0000.., the step.
 
 Both files or neither: a checkpoint is written into DIR.new (each file fsynced), then DIR
 is moved to DIR.old, DIR.new to DIR, and DIR.old removed. A run killed between the two
@@ -24,7 +25,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vaufic_jax.controller import ControllerParams
-from vaufic_jax.outputs import diff_fields, dumps, fsync_dir, fsync_file
+from vaufic_jax.outputs import diff_fields, dumps, fsync_dir, fsync_file, provenance
 from vaufic_jax.tuning.config import TunerConfig
 from vaufic_jax.tuning.params import Theta, TuningError, params_json, to_params
 
@@ -58,6 +59,7 @@ def save_checkpoint(
         "params": params_json(to_params(theta, base), cfg.names),
         "log_params": {n: np.asarray(v).tolist() for n, v in theta.items()},
         "history": history,
+        "provenance": provenance(),  # command, commit, dirty tree, machine, date
     }
     (new / "params.json").write_text(dumps(doc))
     arrays = {f"theta/{n}": np.asarray(v) for n, v in theta.items()}
