@@ -12,10 +12,13 @@ from typing import Any
 import matplotlib
 
 matplotlib.use("Agg")
+import jax
 import jax.numpy as jnp
 import matplotlib.pyplot as plt
+import matplotlib.ticker
 import numpy as np
 
+from vaufic_jax import metrics
 from vaufic_jax.controller import ControllerParams
 from vaufic_jax.scenes import grid, surfaces
 
@@ -38,79 +41,275 @@ def _np(traj) -> dict[str, np.ndarray]:
 
 
 def plot_yz(traj, surface: surfaces.Surface, path: pathlib.Path, title: str = "") -> None:
-    """Fig. 2: the ee's y-z trajectory in the base frame against the surface model."""
+    """Fig. 2: the ee's y-z trajectory in the base frame against the surface model, both
+    axes in mm."""
     tr = _np(traj)
     x_mean = float(np.mean(tr["p_0_ee"][:, 0]) - grid.P_0_SURFACE[0])
     ys = np.linspace(tr["p_0_ee"][:, 1].min() - 0.03, tr["p_0_ee"][:, 1].max() + 0.03, 400)
-    hs = np.asarray(
-        jnp.stack([surfaces.height(surface, jnp.asarray(x_mean), jnp.asarray(y)) for y in ys])
-    )
+    hs = np.asarray(jax.vmap(lambda y: surfaces.height(surface, jnp.asarray(x_mean), y))(ys))
     fig, ax = plt.subplots(figsize=(7, 3.2), constrained_layout=True)
-    ax.fill_between(ys, 0, 1e3 * hs, color="0.85", label=f"surface model at x = {x_mean:+.3f} m")
+    x_base_mm = 1e3 * (x_mean + grid.P_0_SURFACE[0])
+    ax.fill_between(1e3 * ys, 0, 1e3 * hs, color="0.85",
+                    label=f"surface model, section at x = {x_base_mm:.0f} mm (mean ee x)")  # fmt: skip
     c = tr["in_contact"].astype(bool)
-    ax.plot(tr["p_0_ee"][:, 1], 1e3 * tr["p_0_ee"][:, 2], color="C0", lw=0.8, label="ee (tool pad)")
-    ax.plot(
-        tr["p_0_ee"][c, 1], 1e3 * tr["p_0_ee"][c, 2], ".", ms=1.5, color="C3", label="in contact"
-    )
-    ax.set_xlabel("y in base frame [m]")
-    ax.set_ylabel("z [mm]")
+    y_mm, z_mm = 1e3 * tr["p_0_ee"][:, 1], 1e3 * tr["p_0_ee"][:, 2]
+    ax.plot(y_mm, z_mm, color="C0", lw=0.8, label="ee (tool pad)")
+    ax.plot(y_mm[c], z_mm[c], ".", ms=1.5, color="C3", label="in contact")
+    ax.set_xlabel("y in base frame [mm]")
+    ax.set_ylabel("z in base frame [mm]")
     ax.set_title(title or "Visuo-tactile exploration: y-z trajectory vs surface model")
     ax.legend(loc="upper left", fontsize=8)
     save_figure(fig, path, dpi=150)
 
 
-def _force_panel(ax, tr: dict[str, np.ndarray], true_alpha: float) -> None:
-    """Fig. 3c: the force along ee z, observer and true, against rho_frc f_d."""
+# ----------------------------------------------------------------------------------------------
+# Fig. 3 and the scenarios' panels
+
+
+def realign_windows(t_s: np.ndarray, zeta: np.ndarray) -> list[tuple[float, float]]:
+    """The re-alignment windows [s]: the runs of samples where the re-alignment rotation is
+    under way (zeta < 1, eq. zeta), each as (first sample, last sample + one record step)."""
+    t_s, on = np.asarray(t_s), np.asarray(zeta) < 1.0
+    if not on.any():
+        return []
+    dt = float(t_s[1] - t_s[0]) if t_s.size > 1 else 0.0
+    edges = np.diff(np.concatenate([[0], on.astype(np.int8), [0]]))
+    starts, ends = np.nonzero(edges == 1)[0], np.nonzero(edges == -1)[0] - 1
+    return [(float(t_s[a]), float(t_s[b]) + dt) for a, b in zip(starts, ends, strict=True)]
+
+
+def impact(tr: dict[str, np.ndarray]) -> tuple[float, float] | None:
+    """(t [s], f [N]) of the first-contact peak of the true normal force: its maximum from the
+    first contact to `metrics.SETTLE_S` later (`metrics.trajectory_metrics`' impact_peak_n);
+    None without contact."""
+    contact = tr["in_contact"].astype(bool)
+    if not contact.any():
+        return None
+    first = int(np.argmax(contact))
+    window = (np.arange(contact.size) >= first) & ~metrics.settled_mask(tr["t_s"], contact)
+    i = int(np.flatnonzero(window)[np.argmax(tr["f_true_ee"][window, 2])])
+    return float(tr["t_s"][i]), float(tr["f_true_ee"][i, 2])
+
+
+def _tag(ax, tag: str) -> None:
+    ax.text(0.006, 0.94, tag, transform=ax.transAxes, fontsize=9, va="top", fontweight="bold",
+            bbox=dict(fc="white", ec="none", alpha=0.8, pad=1.0))  # fmt: skip
+
+
+def _legend_above(ax, *args, ncol: int = 4) -> None:
+    """The legend in a row above the axes: it never hides a curve."""
+    ax.legend(*args, loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=ncol, fontsize=7,
+              frameon=False, borderaxespad=0.1, handlelength=1.6, columnspacing=1.2)  # fmt: skip
+
+
+def _shade(axs, windows, starts_s=()) -> None:
+    for ax in axs:
+        for a, b in windows:
+            ax.axvspan(a, b, color="C8", alpha=0.18, lw=0)
+        for ts in starts_s:
+            ax.axvline(ts, color="0.4", ls=":", lw=0.8)
+
+
+def _shaping_panel(ax, tr, params, windows, threshold: bool) -> None:
+    """a) rho_align and rho_frc (dashed), the re-alignment windows shaded."""
     t = tr["t_s"]
-    ax.plot(t, tr["rho_frc"] * tr["f_d_ee"][:, 2], "--", color="k", label=r"$\rho_{frc} f_d$")
-    ax.plot(t, tr["f_ext_ee"][:, 2], color="C0", lw=0.8, label="measured (observer)")
-    ax.plot(t, tr["f_true_ee"][:, 2], color="C1", lw=0.4, alpha=true_alpha,
-            label="true contact force")  # fmt: skip
+    ax.plot(t, tr["rho_align"], color="C0", lw=1.4, label=r"$\rho_{align}$")
+    ax.plot(t, tr["rho_frc"], color="C1", lw=1.4, ls="--", label=r"$\rho_{frc}$")
+    if threshold:
+        ax.axhline(float(params.realign_rho), color="k", ls="-.", lw=0.8,
+                   label=rf"re-alignment threshold $\rho_{{align}}$ = {float(params.realign_rho):g}")  # fmt: skip
+    if windows:
+        ax.axvspan(0, 0, color="C8", alpha=0.18, lw=0, label=r"re-alignment ($\zeta$ < 1)")
+    ax.set_ylabel("shaping [-]")
+    ax.set_ylim(-0.05, 1.12)
+    _legend_above(ax)
+
+
+def _position_panels(axs, tr) -> None:
+    """b) desired (dashed) vs actual ee position in the base frame, one axis per panel."""
+    t = tr["t_s"]
+    for i, (ax, n) in enumerate(zip(axs, "xyz", strict=True)):
+        ax.plot(t, 1e3 * tr["p_0_d"][:, i], "--", color="k", lw=0.9)
+        ax.plot(t, 1e3 * tr["p_0_ee"][:, i], color=f"C{i}", lw=1.0)
+        ax.set_ylabel(f"{n} [mm]")
+        ax.yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(3))
+    axs[0].set_title("desired $x_d$ (dashed) vs actual $x$ (solid), ee position in the base frame",
+                     fontsize=8, loc="left", pad=3)  # fmt: skip
+
+
+def _error_panel(ax, tr) -> None:
+    """b') the motion error x~ = x - x_d (the paper's eq. of the compliance law) per axis in
+    mm, its whole-run MAE and RMSE in the legend (`metrics.trajectory_metrics`')."""
+    t = tr["t_s"]
+    e_mm = 1e3 * (tr["p_0_ee"] - tr["p_0_d"])
+    ax.axhline(0.0, color="k", lw=0.6)
+    for i, n in enumerate("xyz"):
+        mae, rmse = np.mean(np.abs(e_mm[:, i])), np.sqrt(np.mean(e_mm[:, i] ** 2))
+        ax.plot(t, e_mm[:, i], color=f"C{i}", lw=0.9,
+                label=rf"$\tilde{{x}}_{n}$: MAE {mae:.1f} mm, RMSE {rmse:.1f} mm")  # fmt: skip
+    ax.set_ylabel(r"$\tilde{x} = x - x_d$ [mm]")
+    _legend_above(ax, ncol=3)
+
+
+# Where the impact inset may go, in the force panel's axes fraction (x0, y0, width, height):
+# right, middle or left below the tracked force, then right or middle above it (the top left
+# holds the impact's note); the one over the fewest samples is used.
+INSET_BOXES = (
+    (0.56, 0.07, 0.42, 0.5), (0.31, 0.07, 0.42, 0.5), (0.06, 0.07, 0.42, 0.5),
+    (0.56, 0.42, 0.42, 0.48), (0.31, 0.42, 0.42, 0.48),
+)  # fmt: skip
+
+
+def _t_limits(t: np.ndarray) -> tuple[float, float]:
+    """The panels' time axis [s]: the run with 1 % margins."""
+    return float(t[0]) - 0.01 * float(t[-1]), 1.01 * float(t[-1])
+
+
+def _inset_box(t, curves, xlim, ylim) -> tuple[float, float, float, float]:
+    """The INSET_BOXES entry that covers the fewest samples of `curves` (ties: the first),
+    its tick labels and title counted (margins left, below and above)."""
+    fx = (np.asarray(t) - xlim[0]) / (xlim[1] - xlim[0])
+    hits = []
+    for x0, y0, w, h in INSET_BOXES:
+        n = 0
+        for c in curves:
+            fy = (np.asarray(c) - ylim[0]) / (ylim[1] - ylim[0])
+            inside = (fx > x0 - 0.05) & (fx < x0 + w + 0.01)
+            n += int(np.sum(inside & (fy > y0 - 0.1) & (fy < y0 + h + 0.08)))
+        hits.append(n)
+    return INSET_BOXES[int(np.argmin(hits))]
+
+
+def _force_panel(ax, tr: dict[str, np.ndarray]) -> None:
+    """c) the force along ee z, observer and true, against rho_frc f_d, on a scale that shows
+    the tracking (samples beyond it marked at its top edge); the first-contact impact in an
+    inset on its full scale, placed where it hides the fewest samples."""
+    t = tr["t_s"]
+    f_d = tr["rho_frc"] * tr["f_d_ee"][:, 2]
+    f_obs, f_true = tr["f_ext_ee"][:, 2], tr["f_true_ee"][:, 2]
+    ax.plot(t, f_d, "--", color="k", lw=1.0, label=r"desired $\rho_{frc} f_d$")
+    ax.plot(t, f_obs, color="C0", lw=0.9, label="measured (observer)")
+    ax.plot(t, f_true, color="C1", lw=0.6, alpha=0.8, label="true contact force")
+    top = max(20.0, 1.25 * float(np.max(f_d)))
+    ylim = (-1.0, top)
+    ax.set_ylim(*ylim)
     ax.set_ylabel(r"$f_z^{ee}$ [N]")
-    ax.set_ylim(-5, 45)
-    ax.legend(loc="upper right", fontsize=7)
+    hit = impact(tr)
+    contact = tr["in_contact"].astype(bool)
+    later = metrics.settled_mask(t, contact) & (np.maximum(f_obs, f_true) > top)
+    if later.any():  # excursions after the impact window, beyond the axis
+        ax.plot(t[later], np.full(later.sum(), top), "^", color="C3", ms=3, clip_on=False,
+                label=f"beyond {top:.0f} N (max {np.max(np.maximum(f_obs, f_true)[later]):.0f} N)")  # fmt: skip
+    _legend_above(ax, ncol=4)
+    if hit is None:
+        return
+    t_pk, f_pk = hit
+    if f_pk > top:
+        ax.annotate(f"impact: {f_pk:.0f} N, off this scale (inset)", xy=(t_pk, top),
+                    xytext=(t_pk + 1.2, 0.9 * top),
+                    fontsize=7, va="top", arrowprops=dict(arrowstyle="->", lw=0.7))  # fmt: skip
+    # The impact window, full scale: first contact -0.05 s to SETTLE_S after it.
+    t0 = float(t[np.argmax(contact)])
+    win = (t >= t0 - 0.05) & (t <= t0 + metrics.SETTLE_S)
+    ins = ax.inset_axes(_inset_box(t, (f_d, f_obs, f_true), _t_limits(t), ylim), zorder=5)
+    ins.plot(t[win], f_d[win], "--", color="k", lw=0.8)
+    ins.plot(t[win], f_obs[win], color="C0", lw=0.9)
+    ins.plot(t[win], f_true[win], color="C1", lw=0.8)
+    ins.plot([t_pk], [f_pk], "v", color="C3", ms=4)
+    ins.text(t_pk + 0.02, f_pk, f"true peak {f_pk:.1f} N at {t_pk:.2f} s", fontsize=6.5,
+             va="top", color="C3")  # fmt: skip
+    ins.set_ylim(min(-2.0, float(np.min(f_true[win]))), 1.12 * f_pk)
+    ins.set_xlim(t[win][0], t[win][-1])
+    ins.tick_params(labelsize=6, pad=1)
+    ins.set_title(f"first contact at {t0:.2f} s, full scale [N]", fontsize=6.5, pad=2)
 
 
-def _tank_panel(ax, tr: dict[str, np.ndarray], params: ControllerParams) -> None:
-    """Fig. 3d: both tank levels with their limits (the last panel: it carries the t axis)."""
+def _friction_panel(ax, tr: dict[str, np.ndarray]) -> None:
+    """c') the measured forces along ee x and y (friction), from 0.5 s after the first
+    contact on scale."""
     t = tr["t_s"]
-    ax.plot(t, tr["S_ti_j"], color="C0", label=r"$S_{t,i}$")
-    ax.plot(t, tr["S_tf_j"], color="C1", label=r"$S_{t,f}$")
-    for v, col, ls in (
-        (params.S_ti_max_j, "C0", ":"), (params.S_ti_min_j, "C0", ":"),
-        (params.S_tf_max_j, "C1", "--"), (params.S_tf_min_j, "C1", "--"),
-    ):  # fmt: skip
-        ax.axhline(float(v), color=col, ls=ls, lw=0.8)
-    ax.set_ylabel("tank energy [J]")
-    ax.set_xlabel("t [s]")
-    ax.legend(loc="upper right", fontsize=8)
+    for i, n in enumerate("xy"):
+        ax.plot(t, tr["f_ext_ee"][:, i], color=f"C{i + 2}", lw=0.7, label=rf"$f_{n}^{{ee}}$")
+    ax.axhline(0.0, color="k", lw=0.5)
+    settled = metrics.settled_mask(t, tr["in_contact"])
+    if settled.any():
+        m = float(np.max(np.abs(tr["f_ext_ee"][settled, :2])))
+        ax.set_ylim(-1.25 * m, 1.25 * m)
+    ax.set_ylabel(r"$f_{x,y}^{ee}$ [N]")
+    _legend_above(ax, ncol=2)
 
 
-def plot_panels(traj, params: ControllerParams, path: pathlib.Path, title: str = "") -> None:
-    """Fig. 3: a) rho_align, rho_frc; b) desired vs actual motion (base frame); c) shaped
-    desired vs measured force along ee z; d) tank energies with their limits."""
+def _tank_panel(ax, t, level, upper, lower, name: str, log: bool = False) -> None:
+    """d) one tank level [J] with its upper and lower limits, each labelled with its value."""
+    ax.plot(t, level, color="C0" if name == "t,i" else "C1", lw=1.3, label=rf"$S_{{{name}}}$")
+    for v, sym, where in ((upper, r"\overline{S}", "upper"), (lower, r"\underline{S}", "lower")):
+        ax.axhline(v, color="C3", ls="--", lw=0.8)
+        ax.annotate(rf"{where} limit ${sym}_{{{name}}}$ = {v:g} J", xy=(1.0, v),
+                    xycoords=ax.get_yaxis_transform(), xytext=(-3, 2 if where == "upper" else -2),
+                    textcoords="offset points", ha="right",
+                    va="bottom" if where == "upper" else "top", fontsize=7, color="C3")  # fmt: skip
+    lo, hi = min(float(np.min(level)), lower), max(float(np.max(level)), upper)
+    if log:
+        ax.set_yscale("log")
+        ax.set_ylim(lo / 2.0, hi * 2.0)
+    else:
+        pad = 0.3 * (hi - lo)
+        ax.set_ylim(lo - pad, hi + pad)
+        ax.yaxis.set_major_locator(matplotlib.ticker.MaxNLocator(4))
+    ax.set_ylabel(rf"$S_{{{name}}}$ [J]")
+
+
+def _panels(traj, params, path, *, scenario: bool, realign_starts_s=(), title="") -> None:
     tr = _np(traj)
     t = tr["t_s"]
-    fig, axs = plt.subplots(4, 1, figsize=(7, 9), sharex=True, constrained_layout=True)
-    a = axs[0]
-    a.plot(t, tr["rho_align"], label=r"$\rho_{align}$")
-    a.plot(t, tr["rho_frc"], label=r"$\rho_{frc}$")
-    a.set_ylabel("shaping [-]")
-    a.set_ylim(-0.05, 1.05)
-    a.legend(loc="lower right", fontsize=8)
-    b = axs[1]
-    for i, n in enumerate("xyz"):
-        b.plot(t, 1e3 * tr["p_0_d"][:, i], "--", color=f"C{i}", lw=0.8, label=f"{n} desired")
-        b.plot(t, 1e3 * tr["p_0_ee"][:, i], color=f"C{i}", lw=0.8, label=f"{n} actual")
-    b.set_ylabel("position [mm]")
-    b.legend(loc="upper left", fontsize=7, ncol=3)
-    _force_panel(axs[2], tr, true_alpha=0.6)
-    _tank_panel(axs[3], tr, params)
-    for ax, tag in zip(axs, "abcd", strict=True):
-        ax.text(0.005, 0.92, f"{tag})", transform=ax.transAxes, fontsize=9, va="top")
+    windows = realign_windows(t, tr["zeta"])
+    rows = ["a", "b_x", "b_y", "b_z", "b_err", "c", "c_fric", "d_i", "d_f"]
+    heights = [1.0, 0.5, 0.5, 0.5, 1.0, 1.5, 0.6, 0.8, 0.8]
+    if scenario:
+        rows[1:4], heights[1:4] = ["b_zeta"], [0.9]
+    fig, axs = plt.subplots(len(rows), 1, figsize=(7.5, 1.45 * sum(heights) + 0.8), sharex=True,
+                            height_ratios=heights, constrained_layout=True)  # fmt: skip
+    ax = dict(zip(rows, axs, strict=True))
+    _shaping_panel(ax["a"], tr, params, windows, threshold=scenario)
+    if scenario:
+        b = ax["b_zeta"]
+        b.plot(t, tr["zeta"], color="C2", label=r"$\zeta$ (re-alignment progress)")
+        b.set_ylabel(r"$\zeta$ [-]")
+        b.set_ylim(-0.05, 1.1)
+        b2 = b.twinx()
+        b2.plot(t, np.degrees(tr["theta_rad"]), color="C4", lw=0.8, label=r"$\theta$ (seen)")
+        b2.set_ylabel(r"$\theta$ [deg]")
+        lines = b.get_lines() + b2.get_lines()
+        _legend_above(b, lines, [ln.get_label() for ln in lines], ncol=2)
+    else:
+        _position_panels([ax["b_x"], ax["b_y"], ax["b_z"]], tr)
+    _error_panel(ax["b_err"], tr)
+    _force_panel(ax["c"], tr)
+    _friction_panel(ax["c_fric"], tr)
+    _tank_panel(ax["d_i"], t, tr["S_ti_j"], float(params.S_ti_max_j), float(params.S_ti_min_j),
+                "t,i", log=scenario)  # fmt: skip
+    _tank_panel(ax["d_f"], t, tr["S_tf_j"], float(params.S_tf_max_j), float(params.S_tf_min_j),
+                "t,f")  # fmt: skip
+    _shade(axs, windows, realign_starts_s)
+    tags = {"a": "a)", "b_x": "b)", "b_zeta": "b)", "b_err": "b')", "c": "c)", "c_fric": "c')",
+            "d_i": "d)", "d_f": "d')"}  # fmt: skip
+    for k, tag in tags.items():
+        if k in ax:
+            _tag(ax[k], tag)
+    axs[-1].set_xlabel("t [s]")
+    axs[-1].set_xlim(*_t_limits(t))
     if title:
         fig.suptitle(title)
     save_figure(fig, path, dpi=150)
+
+
+def plot_panels(traj, params: ControllerParams, path: pathlib.Path, title: str = "") -> None:
+    """Fig. 3, in the paper's order: a) rho_align, rho_frc; b) desired vs actual motion in the
+    base frame per axis [mm], b') the motion error x~ = x - x_d per axis [mm]; c) shaped desired
+    vs measured and true force along ee z [N], the first-contact impact in an inset on its full
+    scale, c') the friction forces along ee x, y [N]; d) S_t,i, d') S_t,f [J], each on its own
+    axis with its labelled limits. Shaded: re-alignment windows (zeta < 1)."""
+    _panels(traj, params, path, scenario=False, title=title)
 
 
 def plot_scenario_panels(
@@ -118,37 +317,53 @@ def plot_scenario_panels(
 ) -> None:
     """Fig. 3 for a scenario (vaufic_jax.scenarios): a) rho_align with the re-alignment
     threshold, rho_frc; b) the re-alignment low-pass zeta (eq. zeta) and the seen angle theta
-    (eq. visual_error); c) the force along ee z, observer and true, against rho_frc f_d; d) both
-    tank levels with their limits. Dotted verticals: re-alignment starts."""
-    tr = _np(traj)
-    t = tr["t_s"]
-    fig, axs = plt.subplots(4, 1, figsize=(7, 8), sharex=True, constrained_layout=True)
-    a = axs[0]
-    a.plot(t, tr["rho_align"], label=r"$\rho_{align}$")
-    a.plot(t, tr["rho_frc"], label=r"$\rho_{frc}$")
-    a.axhline(float(params.realign_rho), color="k", ls="--", lw=0.8, label="re-alignment threshold")
-    a.set_ylabel("shaping [-]")
-    a.set_ylim(-0.05, 1.05)
-    a.legend(loc="lower left", fontsize=7)
-    b = axs[1]
-    b.plot(t, tr["zeta"], color="C2", label=r"$\zeta$ (re-alignment progress)")
-    b.set_ylabel(r"$\zeta$ [-]")
-    b.set_ylim(-0.05, 1.05)
-    b2 = b.twinx()
-    b2.plot(t, np.degrees(tr["theta_rad"]), color="C4", lw=0.8, label=r"$\theta$ (seen)")
-    b2.set_ylabel(r"$\theta$ [deg]")
-    lines = b.get_lines() + b2.get_lines()
-    b.legend(lines, [ln.get_label() for ln in lines], loc="lower right", fontsize=7)
-    _force_panel(axs[2], tr, true_alpha=0.7)
-    _tank_panel(axs[3], tr, params)
-    axs[3].set_yscale("log")
-    for ax, tag in zip(axs, "abcd", strict=True):
-        for ts in realign_starts_s:
-            ax.axvline(ts, color="0.5", ls=":", lw=0.8)
-        ax.text(0.005, 0.92, f"{tag})", transform=ax.transAxes, fontsize=9, va="top")
-    if title:
-        fig.suptitle(title)
-    save_figure(fig, path, dpi=110)
+    (eq. visual_error), b') the motion error x~ per axis [mm]; c), c') the forces as in
+    `plot_panels`; d) S_t,i (log scale), d') S_t,f with their labelled limits. Shaded:
+    re-alignment windows; dotted verticals: re-alignment starts."""
+    _panels(traj, params, path, scenario=True, realign_starts_s=realign_starts_s, title=title)
+
+
+# ----------------------------------------------------------------------------------------------
+# Batched evaluation (vaufic_jax.batch)
+
+
+def plot_success_by_kind(
+    per_kind: dict[str, dict[str, Any]], path: pathlib.Path, title: str = ""
+) -> None:
+    """dist_success_by_kind.png: one horizontal bar per surface kind, its success rate with
+    the count beside it ("920 / 922, 99.8 %"). per_kind: kind -> {"n", "n_success"} (a batch
+    summary's `per_kind`), drawn top to bottom in its order."""
+    kinds = list(per_kind)
+    n = np.array([per_kind[k]["n"] for k in kinds], float)
+    ok = np.array([per_kind[k]["n_success"] for k in kinds], float)
+    rate = np.divide(ok, n, out=np.zeros_like(n), where=n > 0)
+    y = np.arange(len(kinds))
+    fig, ax = plt.subplots(figsize=(7, 0.32 * len(kinds) + 1.1), constrained_layout=True)
+    ax.barh(y, rate, height=0.7, color=["C2" if r == 1.0 else "C1" for r in rate])
+    for yi, r, o, m in zip(y, rate, ok, n, strict=True):
+        pct = f"{100 * r:.1f}" if o == m or round(100 * r, 1) < 100 else f"{100 * r:.2f}"
+        ax.text(1.01, yi, f"{o:.0f} / {m:.0f}, {pct} %", va="center", fontsize=8)
+    ax.set_yticks(y, kinds, fontsize=8)
+    ax.invert_yaxis()
+    ax.set_xlim(0, 1.3)
+    ax.set_xticks(np.linspace(0, 1, 6))
+    ax.set_xlabel("success rate (orange: below 100 %)")
+    ax.grid(alpha=0.3, axis="x")
+    ax.set_title(title or f"success by surface kind, {int(n.sum())} environments", fontsize=9)
+    save_figure(fig, path, dpi=130)
+
+
+def replot_batch(folder: pathlib.Path) -> list[pathlib.Path]:
+    """Redraw a finished batch folder's figures from what it keeps: dist_success_by_kind.png
+    from summary.json's `per_kind` (batch folders of GPU runs keep no rows.csv, so the
+    histograms, drawn from the rows, are left as they are). Returns the paths written."""
+    import json
+
+    folder = pathlib.Path(folder)
+    summary = json.loads((folder / "summary.json").read_text())
+    path = folder / "dist_success_by_kind.png"
+    plot_success_by_kind(summary["per_kind"], path)
+    return [path]
 
 
 # ----------------------------------------------------------------------------------------------
