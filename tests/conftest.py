@@ -32,7 +32,14 @@ jax.config.update("jax_enable_x64", False)
 
 # Like diffrax: any implicit rank promotion (e.g. (3,) + (3, 1)) is an error in the tests of
 # our own JAX code. Not globally: MJX itself broadcasts (3, 3) * (3,) inside mjx.step.
-STRICT_RANK_MODULES = ("test_controller_reference", "test_controller_properties", "test_so3")
+STRICT_RANK_MODULES = (
+    "test_controller_reference",
+    "test_tank_properties",
+    "test_shaping_properties",
+    "test_transforms",
+    "test_step_gradients_and_params",
+    "test_so3",
+)
 
 
 @pytest.fixture(autouse=True)

@@ -565,7 +565,7 @@ def _sequence_inputs(seed, n, dt, p0, R0):
     return make_sensed(**{k: np.stack([o[k] for o in out]) for k in out[0]})
 
 
-N_SEQ = 240  # shared with test_controller_properties.py (one rollout compile per options)
+N_SEQ = 240  # shared with test_tank_properties.py (one rollout compile per options)
 
 
 def _sequence_case():

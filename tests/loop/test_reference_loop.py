@@ -117,7 +117,7 @@ def _run_both(
     m = rollout.put_model(cm)
     fn = jax.jit(lambda p, s, k: rollout.rollout(p, s, paper_policy(), k, model=m, config=cfg))
     # The reference loop keeps no passivity ledger (the books are checked per step against
-    # the numpy controller: test_controller_reference.py, test_controller_properties.py).
+    # the numpy controller: test_controller_reference.py and the property tests in tests/controller/).
     traj = vars(fn(params, scene, jax.random.PRNGKey(0)))
     mj = {k: np.asarray(v) for k, v in traj.items() if k != "ledger"}
     ref = reference_rollout_like(params, scene, paper_policy(), model=cm, config=cfg)
