@@ -2,6 +2,7 @@
 
     results = run_variants(ablation_configs(config))   {variant: rows}, sampled curvatures
     table = compare(results, base="va_ufic")            paired differences with bootstrap CIs
+    compare_params(params_a, params_b, config)          two gain sets, the same statistics
 
 Every variant runs the same environments (environment i depends on (seed, i) alone, so the
 ablations differ from VA-UFIC only by the switch they turn off), and each metric is compared
@@ -97,6 +98,24 @@ def _usable(row: Mapping[str, Any], column: str) -> bool:
     return column == "failure" or not row.get("failed", True)
 
 
+def bootstrap_mean_ci(
+    values: np.ndarray, *, n_boot: int = 2000, level: float = 0.95, seed: int = 0
+) -> tuple[float, float, float]:
+    """(mean, ci_low, ci_high) of the mean of `values` (k,) (finite): the percentile
+    bootstrap, `n_boot` resamples of the k values with replacement, seeded (the same numbers
+    for the same inputs). nan for k = 0; for k = 1 the interval is the value itself."""
+    v = np.asarray(values, float)
+    if v.size == 0:
+        return math.nan, math.nan, math.nan
+    if not (isinstance(n_boot, int) and n_boot >= 1 and 0 < level < 1):
+        raise AblationError(f"need n_boot >= 1 and level in (0, 1), got {n_boot}, {level}")
+    rng = np.random.default_rng(seed)
+    means = v[rng.integers(0, v.size, (n_boot, v.size))].mean(axis=1)
+    q = (1.0 - level) / 2.0
+    lo, hi = np.quantile(means, [q, 1.0 - q])
+    return float(v.mean()), float(lo), float(hi)
+
+
 def paired_difference(
     base_rows: list[Mapping[str, Any]],
     other_rows: list[Mapping[str, Any]],
@@ -119,10 +138,7 @@ def paired_difference(
         nan = math.nan
         return PairedDifference(0, nan, nan, nan, nan, 0, 0, nan, nan, res)
     d = a[:, 1] - a[:, 0]
-    rng = np.random.default_rng(seed)
-    means = d[rng.integers(0, d.size, (n_boot, d.size))].mean(axis=1)
-    q = (1.0 - level) / 2.0
-    lo, hi = np.quantile(means, [q, 1.0 - q])
+    _, lo, hi = bootstrap_mean_ci(d, n_boot=n_boot, level=level, seed=seed)
     return PairedDifference(
         n=int(d.size), mean=float(d.mean()), ci_low=float(lo), ci_high=float(hi),
         median=float(np.median(d)), n_worse=int((d > 0).sum()), n_better=int((d < 0).sum()),
@@ -161,6 +177,57 @@ def compare(
             if v != base
         }
     return out
+
+
+@dataclasses.dataclass(frozen=True)
+class ParamsComparison:
+    """Two gain sets on the same environments: `table` is `compare`'s {group: {names[1]:
+    {metric: PairedDifference}}} (d = names[1] - names[0]), `rows` the batch rows of each."""
+
+    names: tuple[str, str]
+    table: dict[str, dict[str, dict[str, PairedDifference]]]
+    rows: dict[str, list[dict[str, Any]]]
+
+    def markdown(self, group: str = "all") -> str:
+        """`markdown` of one group, the difference named names[1] - names[0]."""
+        return markdown(self.table, group, difference=f"{self.names[1]} - {self.names[0]}")
+
+
+def compare_params(
+    params_a: Any,
+    params_b: Any,
+    config: Any,
+    *,
+    names: tuple[str, str] = ("a", "b"),
+    metrics: tuple[str, ...] = tuple(STUDY_METRICS),
+    group_by: str | None = "kind",
+    n_boot: int = 2000,
+    seed: int = 0,
+    progress: bool = False,
+) -> ParamsComparison:
+    """Two gain sets (`ControllerParams`) compared on the same environments, paired.
+
+    config: a `batch.BatchConfig` (n, seed, kinds, stratify, vision, contact, duration, ...);
+    each gain set runs it with only `params` replaced, so environment i is the same surface,
+    start pose and noise for both (it depends on (seed, i) alone). Each metric is compared
+    environment by environment, d_i = metric_i(b) - metric_i(a), lower is better (the
+    ablation study's statistics: mean with its bootstrap CI, median, counts worse / better;
+    `paired_difference`), over all environments and per `group_by` value (the surface
+    kind by default; None: all only). For rows already computed use `compare({"a": rows_a,
+    "b": rows_b}, base="a")`."""
+    from vaufic_jax.controller import require_params
+
+    require_params(params_a, "ablation.compare_params(params_a, ...)")
+    require_params(params_b, "ablation.compare_params(params_b, ...)")
+    if len(names) != 2 or names[0] == names[1]:
+        raise AblationError(f"names must be two distinct names, got {names!r}")
+    configs = {names[0]: dataclasses.replace(config, params=params_a),
+               names[1]: dataclasses.replace(config, params=params_b)}  # fmt: skip
+    rows = run_variants(configs, progress=progress)
+    table = compare(
+        rows, base=names[0], metrics=metrics, group_by=group_by, n_boot=n_boot, seed=seed
+    )
+    return ParamsComparison(names=tuple(names), table=table, rows=rows)
 
 
 def variants(names: tuple[str, ...] | None = None) -> dict[str, ControllerOptions]:

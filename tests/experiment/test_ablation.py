@@ -99,3 +99,83 @@ def test_unknown_variants_are_clear_errors():
     with pytest.raises(ablation.AblationError, match="no base"):
         ablation.compare({"no_tanks": []})
     assert list(ablation.variants(("no_tanks",))) == ["va_ufic", "no_tanks"]
+
+
+def test_bootstrap_mean_ci_is_the_paired_differences():
+    """The paired difference's CI is `bootstrap_mean_ci` of the differences (one code path)."""
+    rng = np.random.default_rng(4)
+    base = rng.normal(3.0, 1.0, 50)
+    other = base + rng.normal(0.2, 0.5, 50)
+    d = ablation.paired_difference(_rows(base), _rows(other), "force_true_rmse_settled_n")
+    mean, lo, hi = ablation.bootstrap_mean_ci(other - base)
+    assert (d.mean, d.ci_low, d.ci_high) == pytest.approx((mean, lo, hi), rel=1e-12)
+    assert all(math.isnan(x) for x in ablation.bootstrap_mean_ci(np.zeros(0)))
+    assert ablation.bootstrap_mean_ci(np.asarray([2.5])) == (2.5, 2.5, 2.5)
+
+
+def test_compare_params_pairs_the_same_environments(monkeypatch):
+    """compare_params runs one BatchConfig twice, only `params` replaced, and pairs the rows
+    by environment: here the rows' metric is a function of the gains (K_p z) and of the
+    environment, so d = 0.5 exactly on every environment and kind."""
+    from vaufic_jax import batch, controller
+
+    seen = {}
+
+    def fake_run_variants(configs, progress=True):
+        for name, cfg in configs.items():
+            seen[name] = cfg
+        out = {}
+        for name, cfg in configs.items():
+            kp = float(cfg.params.K_p[2])
+            out[name] = [dict(r, force_true_rmse_settled_n=i + kp) for i, r in
+                         enumerate(_rows(np.zeros(6), kind="flat"))]  # fmt: skip
+            for r in out[name][3:]:
+                r["kind"] = "step"
+        return out
+
+    monkeypatch.setattr(ablation, "run_variants", fake_run_variants)
+    cfg = batch.BatchConfig(n=6, vision="oracle", duration_s=0.05)
+    a = controller.make_params()
+    b = controller.make_params(K_p=[0.6, 0.6, 1.1, 0.6, 0.6, 0.6])
+    res = ablation.compare_params(a, b, cfg, names=("table1", "tuned"), n_boot=200,
+                                  metrics=("force_true_rmse_settled_n",))  # fmt: skip
+    assert seen["table1"].params is a and seen["tuned"].params is b
+    assert dataclasses_equal_but_params(seen["table1"], seen["tuned"])
+    assert set(res.table) == {"all", "flat", "step"}
+    for g in res.table:
+        d = res.table[g]["tuned"]["force_true_rmse_settled_n"]
+        assert d.mean == pytest.approx(0.5) and d.ci_low == pytest.approx(0.5)
+        assert d.verdict == "worse"
+    assert res.table["all"]["tuned"]["force_true_rmse_settled_n"].n == 6
+    assert "tuned - table1" in res.markdown() and "**worse**" in res.markdown("step")
+    with pytest.raises(controller.InvalidParameterError, match="compare_params"):
+        ablation.compare_params({"C_m": 1.0}, b, cfg)
+    with pytest.raises(ablation.AblationError, match="two distinct names"):
+        ablation.compare_params(a, b, cfg, names=("x", "x"))
+
+
+def dataclasses_equal_but_params(c1, c2) -> bool:
+    import dataclasses
+
+    return all(
+        getattr(c1, f.name) == getattr(c2, f.name)
+        for f in dataclasses.fields(c1)
+        if f.name != "params"
+    )
+
+
+@pytest.mark.slow
+def test_compare_params_end_to_end():
+    """A real (short) batch: the same gains twice give d = 0 on every environment (the
+    same program on the same environments), rows in the stratified kinds."""
+    from vaufic_jax import batch, controller
+
+    cfg = batch.BatchConfig(n=2, vision="oracle", duration_s=0.1, kinds=("flat", "bump"),
+                            stratify=True)  # fmt: skip
+    a = controller.make_params()
+    res = ablation.compare_params(a, controller.make_params(), cfg, n_boot=100)
+    for m in ("failure", "contact_loss_fraction"):  # defined for every run environment
+        d = res.table["all"]["b"][m]
+        assert d.n == 2 and d.mean == 0.0 and d.verdict == "no change"
+    assert [r["kind"] for r in res.rows["a"]] == ["flat", "bump"]
+    assert set(res.table) == {"all", "flat", "bump"}

@@ -25,6 +25,8 @@ from .folder import FolderResult, estimate, evaluate_to, run_identity
 from .reporting import (
     metric_columns,
     passivity_summary,
+    per_kind_metrics,
+    per_kind_metrics_table,
     per_kind_table,
     plot_distributions,
     summarize,
@@ -51,6 +53,8 @@ __all__ = [
     "make_envs",
     "metric_columns",
     "passivity_summary",
+    "per_kind_metrics",
+    "per_kind_metrics_table",
     "per_kind_table",
     "plot_distributions",
     "round_chunk",

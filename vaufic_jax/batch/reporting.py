@@ -19,6 +19,7 @@ from typing import Any
 import numpy as np
 
 from vaufic_jax import metrics, passivity, report
+from vaufic_jax.ablation import bootstrap_mean_ci
 from vaufic_jax.scenes import KINDS
 from vaufic_jax.scenes.surfaces import FIELDS as SURFACE_FIELDS
 
@@ -183,13 +184,86 @@ def passivity_summary(rows: list[dict[str, Any]]) -> dict[str, Any]:
     }
 
 
+# The metrics summarised per kind (`per_kind_metrics`): force, motion (after alignment:
+# the whole-run motion error is degenerate over the re-alignment at the start, `metrics`),
+# alignment, impact, contact, passivity.
+KIND_METRICS: tuple[str, ...] = (
+    "force_mae_n", "force_rmse_n", "force_true_rmse_settled_n", "force_true_min_settled_n",
+    "impact_peak_n", "motion_mae_after_align_x_mm", "motion_mae_after_align_y_mm",
+    "motion_mae_after_align_z_mm", "motion_rmse_after_align_x_mm",
+    "motion_rmse_after_align_y_mm", "motion_rmse_after_align_z_mm", "alignment_mean_deg",
+    "alignment_max_deg", "contact_loss_fraction", "passivity_excess_j",
+)  # fmt: skip
+
+
+def per_kind_metrics(
+    rows: list[dict[str, Any]],
+    columns: tuple[str, ...] = KIND_METRICS,
+    *,
+    level: float = 0.95,
+    n_boot: int = 2000,
+    seed: int = 0,
+) -> dict[str, dict[str, dict[str, Any]]]:
+    """{kind: {metric: stats}} over the environments that ran and did not fail (as the
+    summary's distributions), one entry per kind present and "all". stats: n (the finite
+    values), mean, std (ddof 1; None for n < 2), median, and ci_low / ci_high, the `level`
+    percentile-bootstrap interval of the mean (`ablation.bootstrap_mean_ci`, seeded: the
+    same rows give the same numbers); None where n = 0. Units: the metric's (its name)."""
+    good = [r for r in _ran(rows) if not r.get("failed", True)]
+    groups = {k: [r for r in good if r["kind"] == k] for k in KINDS}
+    groups = {k: g for k, g in groups.items() if any(r["kind"] == k for r in rows)}
+    groups["all"] = good
+    out: dict[str, dict[str, dict[str, Any]]] = {}
+    for k, g in groups.items():
+        out[k] = {}
+        for c in columns:
+            v = np.asarray([r.get(c, np.nan) for r in g], dtype=np.float64)
+            v = v[np.isfinite(v)]
+            mean, lo, hi = bootstrap_mean_ci(v, n_boot=n_boot, level=level, seed=seed)
+            out[k][c] = {
+                "n": int(v.size), "mean": _json_float(mean),
+                "std": _json_float(float(np.std(v, ddof=1))) if v.size > 1 else None,
+                "median": _json_float(float(np.median(v))) if v.size else None,
+                "ci_low": _json_float(lo), "ci_high": _json_float(hi),
+            }  # fmt: skip
+    return out
+
+
+def per_kind_metrics_table(
+    table: dict[str, dict[str, dict[str, Any]]],
+    columns: tuple[str, ...] = (
+        "force_true_rmse_settled_n",
+        "impact_peak_n",
+        "motion_mae_after_align_y_mm",
+        "alignment_mean_deg",
+    ),
+) -> str:
+    """Markdown of `per_kind_metrics` (or a summary's "per_kind_metrics"): a row per kind,
+    a column per metric, each cell "mean +- std [ci_low, ci_high] (n)"."""
+    lines = ["| kind | " + " | ".join(columns) + " |", "|---" * (len(columns) + 1) + "|"]
+    for kind, ms in table.items():
+        cells = []
+        for c in columns:
+            st = ms.get(c)
+            if not st or not st["n"]:
+                cells.append("n/a")
+                continue
+            sd = "" if st["std"] is None else f" +- {st['std']:.3g}"
+            cells.append(f"{st['mean']:.3g}{sd} [{st['ci_low']:.3g}, {st['ci_high']:.3g}] "
+                         f"({st['n']})")  # fmt: skip
+        lines.append(f"| {kind} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def summarize(
     rows: list[dict[str, Any]], *, settings: dict | None = None, timing: dict | None = None
 ) -> dict[str, Any]:
     """summary.json: counts (setup failures by reason, loop failures, crashed chunks, tank
     crossings), success rate over all n (setup failures count as failures) and over the
-    environments that ran, the per-kind table, mean / median / p5 / p95 / min / max of each
-    metric over the environments that ran and did not fail, machine, date, times, rates."""
+    environments that ran, the per-kind table, the per-kind metric summaries (mean, std,
+    bootstrap CI of the mean: `per_kind_metrics`), mean / median / p5 / p95 / min / max of
+    each metric over the environments that ran and did not fail, machine, date, times,
+    rates."""
     ran = _ran(rows)
     good = [r for r in ran if not r.get("failed", True)]
     n_ok = sum(r["success"] for r in rows)
@@ -245,6 +319,7 @@ def summarize(
         "tank_min_margin_low_j": margins,
         "passivity": passivity_summary(rows),
         "per_kind": kinds,
+        "per_kind_metrics": per_kind_metrics(rows),
         "distributions": dist,
         "settings": settings or {},
         "timing": {
