@@ -57,8 +57,10 @@ def plot_yz(traj, surface: surfaces.Surface, path: pathlib.Path, title: str = ""
     ax.plot(y_mm[c], z_mm[c], ".", ms=1.5, color="C3", label="in contact")
     ax.set_xlabel("y in base frame [mm]")
     ax.set_ylabel("z in base frame [mm]")
-    ax.set_title(title or "Visuo-tactile exploration: y-z trajectory vs surface model")
-    ax.legend(loc="upper left", fontsize=8)
+    fig.suptitle(title or "Visuo-tactile exploration: y-z trajectory vs surface model")
+    # The legend above the axes: it never hides the path.
+    ax.legend(loc="lower left", bbox_to_anchor=(0.0, 1.0), ncol=3, fontsize=8, frameon=False,
+              borderaxespad=0.1)  # fmt: skip
     save_figure(fig, path, dpi=150)
 
 
