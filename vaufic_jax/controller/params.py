@@ -25,7 +25,10 @@ class ControllerParams:
 
     K_max_ee: jnp.ndarray  # (6,) K_max: N/m (translation), N m/rad (rotation). Table I
     damping_ratio: jnp.ndarray  # (6,) "damping coefficient" of Table I, read as damping ratios
-    C_m: jnp.ndarray  # () contact alignment margin C_m. Table I
+    # () contact alignment margin C_m (h = 1 - C / C_m). Table I. Its gradient through the
+    # motion error is degenerate while rho_align sits near 0 at the start (re-alignment
+    # resets the desired translation: `vaufic_jax.metrics`, `tuning.loss`).
+    C_m: jnp.ndarray
     alpha: jnp.ndarray  # () signal strength of the tactile error |f_ext^T x~|. Table I
     xi: jnp.ndarray  # () signal strength of the vision angle theta [1/rad]. Table I
     gamma: jnp.ndarray  # () signal strength of the local curvature l_s. Table I

@@ -5,7 +5,15 @@
 Terms (per environment; `LossConfig` holds the weights):
     force      MSE of f_ext_ee z (observer estimate, as the paper's metric) against
                rho_frc f_d z (force_target="rho_frc", the paper's Fig. 3c) or f_d z [N^2]
-    motion     mean |p_0_ee - p_0_d|^2 [mm^2] (the paper's motion metric)
+    motion     mean |p_0_ee - p_0_d|^2 [mm^2] (the paper's motion metric), over the whole
+               run. Degenerate over the first seconds: rho_align starts at 0 and, while it
+               is at or below realign_rho, the law resets p_0_d to p_0_ee every step, so
+               those samples are 0 by construction and dL/dC_m (and the other monitor
+               gains' alpha, xi, gamma) through this term measures when the re-alignment
+               releases p_0_d, not how well the tool tracks. This term has no settled
+               window (settle_s is the force terms'); the metrics' after-alignment window
+               is `metrics.trajectory_metrics(aligned_rho=...)`, and `path` below is the
+               term that cannot be won by staying in re-alignment.
     path       mean |v_ee - v_d|^2 in the tool plane (ee x, y) [(mm/s)^2]: v_ee the tool's
                velocity R_0_ee(t)^T (p_0_ee(t + tau) - p_0_ee(t)) / tau, v_d the policy's
                (x_d(t + tau) - x_d(t)) / tau, tau = `path_window` recorded samples (0.1 s at

@@ -15,6 +15,12 @@ log space and is scored at the projected point (the same `to_params`). `to_param
 exp(theta) into a validated `make_params()` base with `.replace` inside jit. Inactive
 entries (the force PI's x, y, rotational axes are off by `force_axes_ee`) get an exactly
 zero gradient and stay at Table I.
+
+Degenerate gradients: the monitor's gains (`C_m` above all, which sets where h = 1 - C / C_m
+turns negative) act on the motion error mostly through the start's re-alignment, while
+rho_align sits near 0 and the desired translation is reset to the actual one every step;
+there the motion term's dL/dC_m says when that reset ends, not how well the tool tracks
+(`tuning.loss`, the `motion` term; `metrics`, "Degenerate windows").
 """
 
 from __future__ import annotations
