@@ -29,7 +29,7 @@ from vaufic_jax.errors import Error
 RECORD_BYTES = 66 * 4
 # Compiled programs, the MJX model and the compile's own peak (the tuner's 1.4-1.8 GB RSS).
 OVERHEAD_BYTES = 2 * 2**30
-# Above the fastest loop rates measured (env-steps/s per device; README): the smooth contact,
+# Above the fastest loop rates measured (env-steps/s per device; docs/performance.md): the smooth contact,
 # oracle vision, 82k on a 2-vCPU Intel Xeon (one device), 21.0M on one H100.
 FASTEST_ENV_STEPS_PER_S = {"cpu": 100_000, "gpu": 30_000_000}
 DEFAULT_MAX_HOURS = 24.0

@@ -95,7 +95,7 @@ ANALYTIC_TAU_RTOL = 5e-3
 ANALYTIC_RHO_ATOL = 1e-3
 ANALYTIC_ENERGY_ATOL_J = 2e-3
 # ... and it does not chatter: the true normal force's spread while wiping (measured 0.12 N
-# in both loops over 3-10 s; the height-field "mujoco" contact's: README, "Contact models").
+# in both loops over 3-10 s; the height-field "mujoco" contact's: docs/contact.md).
 ANALYTIC_WIPING_FORCE_STD_N = 0.5
 # SO(3) in the numpy reference vs scipy (both float64).
 ROT_ATOL = 1e-12

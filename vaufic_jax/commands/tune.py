@@ -19,13 +19,8 @@ over, and --resume insists on a checkpoint to continue. DIR is locked while a ru
 Before compiling, the run's cost is printed and a run past --max-hours is refused. Every
 `TunerConfig` field is a flag (`--field-name`, `vaufic_jax.flags`).
 
-Cost on a 2-core CPU (measured 2026-12-15, adam, the defaults: 11 curvatures x 20 s): the
-gradient compiles in ~80 s, a step takes 55-65 s, the held-out evaluation (11 curvatures x
-20 s, Table I and tuned) 44 s; 20 steps take ~23 min, with --transfer-contact mujoco
---transfer-reference mujoco 26 min, peak RSS 1.6 GB. --quick: 137 s. On one H100
-(2026-12-21, forward mode, which --autodiff auto takes on a GPU) the default run took
-12.3 min in two resumed calls: ~2 min of setup and compile, steps of 23-29 s (README,
-"Tuning the gains by gradient").
+What a run costs (the defaults take ~26 min on a 2-core CPU, 12 min on one H100; --quick
+about 2 min): docs/tuning.md, "Quick run" and "Results".
 """
 
 import argparse

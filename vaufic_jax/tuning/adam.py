@@ -4,7 +4,7 @@ a decaying step and backtracking.
 Each step takes the batch gradient (`gradients.make_value_and_grad`) at the current point,
 updates theta with adam and projects it back onto its box (`params.project`; the
 optimiser's state is not reset), then checkpoints. Two safeguards, both measured to matter
-on the default objective (README, "Tuning the gains"):
+on the default objective (docs/tuning.md, "Why these defaults"):
 
 - Step size: cosine decay from `learning_rate` to `lr_decay` x it over `lr_decay_steps`
   accepted steps (`optax.cosine_decay_schedule`; lr_decay 1: constant). At a constant 0.1

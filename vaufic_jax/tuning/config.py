@@ -37,7 +37,7 @@ class TunerConfig:
 
     names: the tuned parameter groups: the monitor's and stiffness's (`DEFAULT_NAMES`) and
       the force PI's (`FORCE_NAMES`) by default: without K_p, K_i the settled force error
-      cannot fall (measured: README, "Tuning the gains").
+      cannot fall (measured: docs/tuning.md, "Why these defaults").
 
     method: "adam" (gradients through the loop) or "cmaes" (evosax, the population vmapped).
     steps: adam steps (each an evaluation of the batch's loss and gradient, accepted or
@@ -68,13 +68,13 @@ class TunerConfig:
     env_batch: environments taken together (vmapped) in the scan over the training batch
       (`gradients.make_env_value_and_grad`) and the held-out set: 1 holds one environment's
       tape in memory; the default 11 (= n_train) runs the batch in one pass, ~2x faster on 2
-      CPU cores than one at a time (measured at 4: README, "Tuning the gains").
+      CPU cores than one at a time (measured at 4: docs/tuning.md, "Why these defaults").
     contact: the training rollouts' contact model, or a tuple of them (an ensemble): each
       training curvature rolled out under each model, the loss the mean over all (curvature,
       model) pairs, each relative to Table I under its own model (`loss.ensemble_loss`). For
       gains that must hold under MuJoCo's contact as well as the smooth one (issue 13,
       point 4: gains tuned on the smooth contact alone made the settled force under MuJoCo's
-      worse, README "Tuning the gains"). CMA-ES only: the gradient through MuJoCo's
+      worse, docs/tuning.md, "Tuned for both contacts"). CMA-ES only: the gradient through MuJoCo's
       height-field contact is chaotic (docs/contact.md).
     train_exact: CMA-ES only: train with the evaluation's loop (the exact law, the scene's
       solver iterations) instead of the smooth law and one solver iteration, which only a

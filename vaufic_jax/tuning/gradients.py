@@ -73,7 +73,7 @@ SAMPLED = ("randomized_smoothing", "zeroth_order", "alpha_order")
 AUTODIFF = ("auto", "reverse", "forward")
 # "auto": forward mode up to this many parameters on a CPU, and on a GPU at any size: on the
 # 2-core CPU forward mode was the faster at 4 and 10 parameters and the slower at 23, on an
-# H200 the faster at 23 (README, "Cost of a gradient"); 12 lies between, not measured.
+# H200 the faster at 23 (docs/tuning.md, "Cost of a gradient"); 12 lies between, not measured.
 FORWARD_MAX_PARAMS_CPU = 12
 DEFAULT_TRUNCATE_S = 3.0  # the `truncated` estimator's window when none is given
 
@@ -140,7 +140,7 @@ def value_and_grad(loss_fn: Callable, autodiff: str = "auto") -> Callable:
     "reverse": `jax.value_and_grad`, one backward pass whatever theta's size d.
     "forward": `jax.jacfwd`, d tangents pushed through the forward pass together, no tape:
     the same gradient (to float rounding), at a cost that grows with d.
-    "auto": `resolve_autodiff` at trace time (README, "Cost of a gradient")."""
+    "auto": `resolve_autodiff` at trace time (docs/tuning.md, "Cost of a gradient")."""
 
     def f(theta):
         flat, unravel = ravel_pytree(theta)

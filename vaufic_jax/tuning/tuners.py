@@ -16,7 +16,7 @@ from vaufic_jax.tuning.config import TunerConfig, TuneResult
 from vaufic_jax.tuning.gradients import SAMPLED
 from vaufic_jax.tuning.params import flatten_theta
 
-# Forward passes a reverse-mode gradient costs (measured 4.75-7.7x on CPUs, README).
+# Forward passes a reverse-mode gradient costs (measured 4.75-7.7x on CPUs: docs/tuning.md, "Cost of a gradient").
 GRADIENT_PASSES = 5.0
 
 
