@@ -441,7 +441,7 @@ def plot_heldout(
 
 def plot_tuner_comparison(out: dict[str, Any], path: pathlib.Path) -> None:
     """Best training loss so far against rollouts (left) and wall-clock (right), every run
-    of each method (`tuning/benchmark_tuner.py`'s result)."""
+    of each method (`experiments/studies/tuner_vs_cmaes/tuner_vs_cmaes.py`'s result)."""
     fig, axes = plt.subplots(1, 2, figsize=(11, 4))
     for ax, x in zip(axes, ("rollouts", "wall_s"), strict=True):
         for i, (method, runs) in enumerate(out["runs"].items()):

@@ -28,15 +28,14 @@ default: `resolve_autodiff`): the same number, at other costs.
   because the gains act through slow state: cutting the whole carry every 0.5 s zeroes
   d/dC_m and d/dalpha (they act through rho_align); that 3 s windows did not align the
   gradient better with the loss's slope was measured with permuted vectors
-  (docs/gradients.md) and is open. Measured cost (`benchmark_tuner.py
-  --cost-only --measure-cost`, 2-core CPU, 2026-12-13): one value_and_grad of the full
-  20 s on 8 curvatures 289 s vs 42 s forward (6.9x), 1.42 GB RSS high-water (compile
-  included).
+  (docs/gradients.md) and is open. Measured cost (`experiments/studies/gradient_cost`,
+  2-core CPU, 2026-12-13): one value_and_grad of the full 20 s on 8 curvatures 289 s vs
+  42 s forward (6.9x), 1.42 GB RSS high-water (compile included).
 - Batch: each environment's gradient is taken separately inside `lax.map` (a scan over the
   environments) and averaged, so memory is one environment's tape and not the batch's.
 - Aggregate: the batch gradient is the mean of the environments' gradients
   (`aggregate="mean"`, the gradient of the batch loss). Under the smooth contact (Table I,
-  `benchmark_tuner.py --gradient-quality first_order`) its cosine with the batch loss's slope
+  `experiments/studies/gradient_quality`) its cosine with the batch loss's slope
   is 0.98 (h = 0.1) to 1.000 (h = 0.01) at 12 s and 0.99 at h = 0.01 at 6 s, where one
   curvature's gradient is 10-20x the others' and the unit-gradient vote (`"direction"`)
   scores 0.71 and the median clip (`"clip"`) 0.92 (docs/gradients.md, "Decided"). The vote
