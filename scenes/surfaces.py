@@ -39,15 +39,17 @@ path. `hfield_data` clips to [0, 1] only to remove that rounding; no other clipp
 """
 
 import dataclasses
+import functools
 import math
-from collections.abc import Sequence
-from typing import NamedTuple
+from collections.abc import Callable, Sequence
+from typing import Any, NamedTuple
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vaufic_jax._pytree import pytree_dataclass
+from vaufic_jax._dtypes import default_float
+from vaufic_jax._pytree import pytree_dataclass, static_field
 from vaufic_jax.errors import Error
 
 from .grid import (
@@ -148,6 +150,106 @@ class Surface:
         return tuple(jnp.shape(self.offset_m))
 
 
+@pytree_dataclass
+class FunctionSurface:
+    """A user's surface h(x, y) = offset_m + fn(x, y[, params]), m, from a JAX function.
+
+    fn: static (hashable; part of the jit cache key): written with jax.numpy for one point
+      (x, y) of S in m, returning the height above the table in m (a scalar); twice
+      differentiable where the tool goes (the contact and the curvatures take its autodiff
+      gradient and Hessian). It is applied elementwise (`jnp.vectorize`), so it need not
+      broadcast.
+    offset_m: () or (n,) m, added to fn; params: None (fn(x, y)) or a pytree of arrays passed
+      as fn(x, y, params). Both are leaves: a batch is the same fn with offset_m (n,) and
+      each params leaf (n, ...), e.g. amplitudes per environment, and gradients w.r.t. them
+      flow. Build with `from_function` (validated).
+    """
+
+    offset_m: jax.Array
+    params: Any = None
+    fn: Callable[..., jax.Array] | None = static_field(default=None)
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """() for one surface, (n,) for a stacked batch."""
+        return tuple(jnp.shape(self.offset_m))
+
+    def height_m(self, x: jax.Array, y: jax.Array) -> jax.Array:
+        """offset_m + fn at (x, y) of S, m; broadcasts over x, y."""
+        if self.params is None:
+            f = jnp.vectorize(self.fn)
+        else:
+            f = jnp.vectorize(lambda a, b: self.fn(a, b, self.params))
+        return self.offset_m + f(x, y)
+
+
+@pytree_dataclass
+class GridSurface:
+    """A user's surface from heights on a regular grid (e.g. a scan): the C2 cubic spline
+    through the samples (tensor-product cubic B-spline, not-a-knot ends), so heights,
+    normals and curvatures are continuous everywhere (`from_grid`; docs/surfaces.md).
+
+    coef_m: (ny + 2, nx + 2) m, or (n, ny + 2, nx + 2) for a batch: the B-spline
+      coefficients (`from_grid` solves them from the (ny, nx) heights; a leaf: batched and
+      differentiable). x0_m, y0_m: S coordinates of sample [0, 0], m; dx_m, dy_m: the
+      spacing along x (columns) and y (rows), m (static). Beyond the grid the surface
+      continues along its tangent plane at the grid's edge (C1 there, as the built-in
+      cylinder's arc).
+    """
+
+    coef_m: jax.Array
+    x0_m: float = static_field(default=0.0)
+    y0_m: float = static_field(default=0.0)
+    dx_m: float = static_field(default=1.0)
+    dy_m: float = static_field(default=1.0)
+
+    @property
+    def batch_shape(self) -> tuple[int, ...]:
+        """() for one surface, (n,) for a stacked batch."""
+        return tuple(jnp.shape(self.coef_m)[:-2])
+
+    @property
+    def grid_shape(self) -> tuple[int, int]:
+        """(ny, nx): the samples the spline interpolates."""
+        ny, nx = jnp.shape(self.coef_m)[-2:]
+        return ny - 2, nx - 2
+
+    def height_m(self, x: jax.Array, y: jax.Array) -> jax.Array:
+        """The spline at (x, y) of S, m (tangent continuation beyond the grid); broadcasts."""
+        return jnp.vectorize(self._height_one)(x, y)
+
+    def _height_one(self, x: jax.Array, y: jax.Array) -> jax.Array:
+        ny, nx = self.grid_shape
+        u = (x - self.x0_m) / self.dx_m  # grid coordinates, samples at integers
+        v = (y - self.y0_m) / self.dy_m
+        uc = jnp.clip(u, 0.0, nx - 1.0)
+        vc = jnp.clip(v, 0.0, ny - 1.0)
+        h, slope = jax.jvp(self._spline, (uc, vc), (u - uc, v - vc))
+        return h + slope  # the tangent plane's continuation (0 inside the grid)
+
+    def _spline(self, u: jax.Array, v: jax.Array) -> jax.Array:
+        ny, nx = self.grid_shape
+        i = jnp.clip(jnp.floor(u), 0, nx - 2).astype(jnp.int32)
+        j = jnp.clip(jnp.floor(v), 0, ny - 2).astype(jnp.int32)
+        block = jax.lax.dynamic_slice(self.coef_m, (j, i), (4, 4))  # rows: v, columns: u
+        return _bspline_weights(v - j) @ block @ _bspline_weights(u - i)
+
+
+AnySurface = Surface | FunctionSurface | GridSurface
+SURFACE_TYPES = (Surface, FunctionSurface, GridSurface)
+
+
+def is_surface(s: object) -> bool:
+    """Whether `s` is a surface every function of this module takes (`AnySurface`)."""
+    return isinstance(s, SURFACE_TYPES)
+
+
+def _bspline_weights(t: jax.Array) -> jax.Array:
+    """(4,) uniform cubic B-spline weights of coefficients j-1 .. j+2 at t in [0, 1] of cell j."""
+    t2, t3 = t * t, t * t * t
+    return jnp.stack([(1 - t) ** 3, 3 * t3 - 6 * t2 + 4, -3 * t3 + 3 * t2 + 3 * t + 1, t3]) / 6.0
+
+
 _DEFAULTS = {
     "offset_m": 0.0,
     "sin_x_amp_m": 0.0,
@@ -192,7 +294,10 @@ class Curvature(NamedTuple):
 
 
 def _smooth_height(s: Surface, x: jax.Array, y: jax.Array) -> jax.Array:
-    """All terms except the edge; broadcasts over x, y."""
+    """All terms except the edge; broadcasts over x, y. (A user's surface, `FunctionSurface`
+    or `GridSurface`, has no separate edge term: its whole height.)"""
+    if not isinstance(s, Surface):
+        return s.height_m(x, y)
     h = s.offset_m + s.tilt_dhdx * x + s.tilt_dhdy * y
     h = h + s.sin_x_amp_m * jnp.sin(2 * jnp.pi * x / s.sin_x_wavelength_m + s.sin_x_phase_rad)
     h = h + s.sin_y_amp_m * jnp.sin(2 * jnp.pi * y / s.sin_y_wavelength_m + s.sin_y_phase_rad)
@@ -219,7 +324,11 @@ def _step_height(s: Surface, x: jax.Array, y: jax.Array) -> jax.Array:
 
 @jax.jit
 def height(s: Surface, x: jax.Array, y: jax.Array) -> jax.Array:
-    """Height h(x, y) of the surface above the table, m; (x, y) in S, m. Broadcasts over x, y."""
+    """Height h(x, y) of the surface above the table, m; (x, y) in S, m. Broadcasts over x, y.
+    Every function below takes a `Surface`, a `FunctionSurface` or a `GridSurface` (`AnySurface`)
+    and reads it through this height (and its autodiff derivatives)."""
+    if not isinstance(s, Surface):
+        return s.height_m(x, y)
     return _smooth_height(s, x, y) + _step_height(s, x, y)
 
 
@@ -420,8 +529,13 @@ def _concrete(s: Surface) -> dict[str, np.ndarray]:
     return out
 
 
-def check_parameters(s: Surface, limits: SurfaceLimits = DEFAULT_LIMITS) -> None:
-    """Raise InvalidSurfaceError for absurd parameters (no grid evaluation). Batches allowed."""
+def check_parameters(s: AnySurface, limits: SurfaceLimits = DEFAULT_LIMITS) -> None:
+    """Raise InvalidSurfaceError for absurd parameters (no grid evaluation). Batches allowed.
+    A user's surface: its form (`_check_user`: the grid's shape, spacing, finite heights and
+    reach, the function's output)."""
+    if not isinstance(s, Surface):
+        _check_user(s)
+        return
     f = _concrete(s)
     shapes = {v.shape for v in f.values()}
     if len(shapes) != 1 or len(next(iter(shapes))) > 1:
@@ -470,12 +584,14 @@ def check_parameters(s: Surface, limits: SurfaceLimits = DEFAULT_LIMITS) -> None
             )
 
 
-def validate(s: Surface, limits: SurfaceLimits = DEFAULT_LIMITS) -> Surface:
+def validate(s: AnySurface, limits: SurfaceLimits = DEFAULT_LIMITS) -> AnySurface:
     """Check `s` (one surface or a batch) against `limits` on the validation grid; return it.
 
     Raises InvalidSurfaceError naming the first violated limit. Points between validation nodes
     (about 4 mm apart) are not checked: there a value can exceed its sampled extreme by about
     (second derivative) x (2 mm)^2 / 2, e.g. 25 um of height on the sharpest bump allowed.
+    A user's surface (`FunctionSurface`, `GridSurface`) is checked against the same limits,
+    its whole height counting as the smooth part, and must be finite there.
     """
     check_parameters(s, limits)
     if s.batch_shape:
@@ -483,6 +599,10 @@ def validate(s: Surface, limits: SurfaceLimits = DEFAULT_LIMITS) -> Surface:
             validate(jax.tree.map(lambda a, i=i: a[i], s), limits)
         return s
     st = jax.tree.map(float, grid_stats(s))
+    if not isinstance(s, Surface) and not all(map(math.isfinite, st)):
+        raise InvalidSurfaceError(
+            f"the surface is not finite on the validation grid (height, slope or curvature): {st}"
+        )
     tol = limits.height_tol_m
     if st.h_min < -tol or st.h_max > ELEVATION_M + tol:
         raise InvalidSurfaceError(
@@ -716,6 +836,8 @@ def combine(
     }
     fields: dict[str, float] = {"tilt_dhdx": 0.0, "tilt_dhdy": 0.0}
     for s in surfaces:
+        if not isinstance(s, Surface):
+            raise InvalidSurfaceError(f"combine takes built-in surfaces, got {type(s).__name__}")
         f = _concrete(s)
         if any(v.shape for v in f.values()):
             raise InvalidSurfaceError("combine takes single surfaces, not batches")
@@ -732,10 +854,19 @@ def combine(
     return _with_offset(fields, offset_m, check, limits)
 
 
-def stack(surfaces: list[Surface] | tuple[Surface, ...]) -> Surface:
-    """Stack single surfaces into one `Surface` with a leading batch axis (n,)."""
+def stack(surfaces: list[AnySurface] | tuple[AnySurface, ...]) -> AnySurface:
+    """Stack single surfaces into one surface with a leading batch axis (n,) (every leaf:
+    `Surface` fields, a `GridSurface`'s coefficients, a `FunctionSurface`'s offset and
+    params). They must be of one type with the same static part (the same grid geometry,
+    the same function)."""
     if not surfaces:
         raise InvalidSurfaceError("stack needs at least one surface")
+    defs = {jax.tree.structure(x) for x in surfaces}
+    if len(defs) != 1 or not all(is_surface(x) for x in surfaces):
+        raise InvalidSurfaceError(
+            "stack takes surfaces of one type with the same static part (grid geometry, "
+            f"function): got {sorted({type(x).__name__ for x in surfaces})}, {len(defs)} forms"
+        )
     if any(isinstance(a, jax.core.Tracer) for a in jax.tree.leaves(surfaces)):
         return jax.tree.map(lambda *a: jnp.stack(a), *surfaces)
     return jax.tree.map(lambda *a: jnp.asarray(np.stack(a)), *surfaces)  # one transfer a field
@@ -750,7 +881,7 @@ def unstack(s: Surface) -> list[Surface]:
 
 
 def _is_batch(s: object) -> bool:
-    return isinstance(s, Surface) and len(s.batch_shape) == 1
+    return is_surface(s) and len(s.batch_shape) == 1
 
 
 def as_batch(surfaces: Surface | Sequence[Surface], where: str = "surfaces") -> Surface:
@@ -769,7 +900,7 @@ def as_list(surfaces: Surface | Sequence[Surface], where: str = "surfaces") -> l
     list or tuple of single surfaces as it is). Errors as `as_batch`."""
     if _is_batch(surfaces):
         return unstack(surfaces)
-    if isinstance(surfaces, Surface):
+    if is_surface(surfaces):
         raise InvalidSurfaceError(
             f"{where} takes several surfaces: a list of Surface or one stacked Surface (fields "
             f"(n,), `scenes.stack`), got a single surface (batch shape {surfaces.batch_shape})"
@@ -779,7 +910,211 @@ def as_list(surfaces: Surface | Sequence[Surface], where: str = "surfaces") -> l
             f"{where} takes a non-empty list of Surface or a stacked Surface, got "
             f"{type(surfaces).__name__}"
         )
-    bad = [i for i, x in enumerate(surfaces) if not isinstance(x, Surface) or x.batch_shape]
+    bad = [i for i, x in enumerate(surfaces) if not is_surface(x) or x.batch_shape]
     if bad:
         raise InvalidSurfaceError(f"{where}: items {bad} are not single (unstacked) surfaces")
     return list(surfaces)
+
+
+# ----------------------------------------------------------------------------------------------
+# A user's own surface: from a JAX height function or from a height grid (docs/surfaces.md).
+
+
+def from_function(
+    fn: Callable[..., jax.Array],
+    *,
+    params: Any = None,
+    offset_m: float = 0.0,
+    check: bool = True,
+    limits: SurfaceLimits = DEFAULT_LIMITS,
+) -> FunctionSurface:
+    """A `FunctionSurface` h(x, y) = offset_m + fn(x, y) (or fn(x, y, params)), m, (x, y) in
+    S, m (the part's centre at the origin, axes of the base frame, heights above the table).
+
+    fn: a JAX function of one point returning its height (scalar, m), twice differentiable:
+      normals and curvatures are its autodiff gradient and Hessian. It is part of the jit
+      cache key (define it once, not in a loop). params: None or a pytree of arrays (one
+      surface; `stack` several for a batch). check: validated against `limits` on the
+      validation grid (heights in [0, ELEVATION_M], slope, radius of curvature, finite),
+      raising InvalidSurfaceError; check=False skips it (needed when params are traced).
+    """
+    if not callable(fn):
+        raise InvalidSurfaceError(f"fn must be a callable h(x, y) -> m, got {fn!r}")
+    s = FunctionSurface(offset_m=jnp.asarray(offset_m, default_float()), params=params, fn=fn)
+    if check:
+        validate(s, limits)
+    return s
+
+
+def _spline_matrix(n: int) -> np.ndarray:
+    """(n + 2, n) float64: the cubic B-spline coefficients of the not-a-knot spline through
+    n >= 4 uniform samples are this times the samples (the interpolation rows
+    (c_{k-1} + 4 c_k + c_{k+1}) / 6 = h_k, and a continuous third derivative at the second and
+    the second-to-last sample)."""
+    return _spline_matrix_cached(int(n)).copy()
+
+
+@functools.lru_cache(maxsize=32)
+def _spline_matrix_cached(n: int) -> np.ndarray:
+    A = np.zeros((n + 2, n + 2))
+    for k in range(n):
+        A[k, k : k + 3] = (1 / 6, 4 / 6, 1 / 6)
+    A[n, 0:5] = (-1, 4, -6, 4, -1)
+    A[n + 1, n - 3 : n + 2] = (-1, 4, -6, 4, -1)
+    return np.linalg.inv(A)[:, :n]
+
+
+GRID_MIN_SAMPLES = 4  # per axis: the not-a-knot spline needs 4
+
+
+def from_grid(
+    heights_m: Any,
+    *,
+    x0_m: float | None = None,
+    y0_m: float | None = None,
+    dx_m: float | None = None,
+    dy_m: float | None = None,
+    check: bool = True,
+    limits: SurfaceLimits = DEFAULT_LIMITS,
+) -> GridSurface:
+    """A `GridSurface` through heights on a regular grid (e.g. a scan), m above the table.
+
+    heights_m: (ny, nx), row i at y = y0_m + i dy_m, column j at x = x0_m + j dx_m (S, m); or
+      (n, ny, nx) for a batch on one grid. ny, nx >= 4. Defaults: the shared height-field
+      grid (`grid.NROW` x `grid.NCOL` over the part's footprint, 8.1 mm apart), so
+      `from_grid(heights.reshape(NROW, NCOL))` takes a surface's `hfield_data` layout.
+    The grid must cover the part's footprint (|x| <= SIZE_X_M / 2, |y| <= SIZE_Y_M / 2):
+    the robot, its camera and the height field reach all of it. The surface is the C2 cubic
+    spline through the samples (B-spline, not-a-knot ends): continuous normals and
+    curvatures; its error against a smooth surface the grid samples is about
+    (5/384) h^4 |d^4h| in height, h^3/24 |d^4h| in slope, (3/8) h^2 |d^4h| in curvature
+    (h the spacing, docs/surfaces.md). check: validated as `validate` (heights in
+    [0, ELEVATION_M], slope, radius of curvature) after the form (`_check_user`); check=False
+    for traced heights (the spline's coefficients are then computed in JAX).
+    """
+    traced = isinstance(heights_m, jax.core.Tracer)
+    h = heights_m if traced else np.asarray(heights_m, dtype=np.float64)
+    shape = tuple(np.shape(h))
+    if len(shape) not in (2, 3):
+        raise InvalidSurfaceError(f"heights_m must be (ny, nx) or (n, ny, nx), got shape {shape}")
+    ny, nx = shape[-2:]
+    if ny < GRID_MIN_SAMPLES or nx < GRID_MIN_SAMPLES:
+        raise InvalidSurfaceError(
+            f"heights_m needs at least {GRID_MIN_SAMPLES} x {GRID_MIN_SAMPLES} samples (ny, nx), "
+            f"got {ny} x {nx}"
+        )
+    if not traced and not np.all(np.isfinite(h)):
+        bad = np.argwhere(~np.isfinite(h))
+        raise InvalidSurfaceError(
+            f"heights_m has {len(bad)} non-finite value(s) (NaN or inf), first at index "
+            f"{tuple(int(v) for v in bad[0])}: fill the scan's holes before building a surface"
+        )
+    default = dx_m is None and dy_m is None and x0_m is None and y0_m is None
+    if default and (ny, nx) != (NROW, NCOL):
+        raise InvalidSurfaceError(
+            f"heights_m of shape ({ny}, {nx}) needs its geometry (x0_m, y0_m, dx_m, dy_m); "
+            f"without it the shared grid ({NROW}, {NCOL}) is assumed"
+        )
+    dx = SIZE_X_M / (NCOL - 1) if dx_m is None else dx_m
+    dy = SIZE_Y_M / (NROW - 1) if dy_m is None else dy_m
+    x0 = float(X_GRID_M[0]) if x0_m is None else x0_m
+    y0 = float(Y_GRID_M[0]) if y0_m is None else y0_m
+    for name, v in (("dx_m", dx), ("dy_m", dy), ("x0_m", x0), ("y0_m", y0)):
+        if (
+            isinstance(v, bool)
+            or not isinstance(v, int | float | np.floating)
+            or not (math.isfinite(v))
+        ):
+            raise InvalidSurfaceError(f"{name} must be a finite number (m), got {v!r}")
+    if not (dx > 0 and dy > 0):
+        raise InvalidSurfaceError(f"dx_m and dy_m must be > 0, got {dx}, {dy}")
+    Ry, Rx = _spline_matrix(ny), _spline_matrix(nx)
+    if traced:
+        f = default_float()
+        coef = jnp.einsum("ai,...ij,bj->...ab", jnp.asarray(Ry, f), h.astype(f), jnp.asarray(Rx, f))
+    else:
+        coef = jnp.asarray(np.einsum("ai,...ij,bj->...ab", Ry, h, Rx), default_float())
+    s = GridSurface(coef_m=coef, x0_m=float(x0), y0_m=float(y0), dx_m=float(dx), dy_m=float(dy))
+    if check:
+        validate(s, limits)
+    return s
+
+
+def grid_heights(s: GridSurface) -> jax.Array:
+    """The samples a `GridSurface` interpolates, (ny, nx) m (or (n, ny, nx)): the spline at
+    its grid nodes (the heights it was built from, to float rounding)."""
+    ny, nx = s.grid_shape
+    Wy, Wx = _node_weights(ny), _node_weights(nx)
+    c = s.coef_m
+    return jnp.einsum("ia,...ab,jb->...ij", jnp.asarray(Wy, c.dtype), c, jnp.asarray(Wx, c.dtype))
+
+
+def _node_weights(n: int) -> np.ndarray:
+    """(n, n + 2): the spline's values at its n nodes from its coefficients."""
+    W = np.zeros((n, n + 2))
+    for k in range(n):
+        W[k, k : k + 3] = (1 / 6, 4 / 6, 1 / 6)
+    return W
+
+
+_REACH_TOL_M = 1e-9  # float rounding of a grid's extent
+
+
+def _check_user(s: FunctionSurface | GridSurface) -> None:
+    """The form of a user's surface, before any limit: a GridSurface's coefficients finite
+    and its grid (>= 4 x 4, spacing > 0) covering the part's footprint; a FunctionSurface's
+    function callable, offset finite, and one point's height a finite scalar."""
+    if isinstance(s, GridSurface):
+        c = s.coef_m
+        if isinstance(c, jax.core.Tracer):
+            raise InvalidSurfaceError(
+                "cannot validate a surface with traced parameters; build it outside jit/vmap "
+                "or pass check=False"
+            )
+        ny, nx = s.grid_shape
+        if c.ndim not in (2, 3) or ny < GRID_MIN_SAMPLES or nx < GRID_MIN_SAMPLES:
+            raise InvalidSurfaceError(
+                f"GridSurface coefficients of shape {c.shape}: build it with from_grid"
+            )
+        if not np.all(np.isfinite(np.asarray(c))):
+            raise InvalidSurfaceError("GridSurface coefficients are not finite")
+        x1, y1 = s.x0_m + (nx - 1) * s.dx_m, s.y0_m + (ny - 1) * s.dy_m
+        need_x, need_y = (
+            (float(X_GRID_M[0]), float(X_GRID_M[-1])),
+            (float(Y_GRID_M[0]), float(Y_GRID_M[-1])),
+        )
+        if (s.x0_m > need_x[0] + _REACH_TOL_M or x1 < need_x[1] - _REACH_TOL_M
+                or s.y0_m > need_y[0] + _REACH_TOL_M or y1 < need_y[1] - _REACH_TOL_M):  # fmt: skip
+            raise InvalidSurfaceError(
+                f"the grid covers x in [{s.x0_m:.4f}, {x1:.4f}], y in [{s.y0_m:.4f}, {y1:.4f}] m "
+                f"of S; it must cover the part's footprint x in [{need_x[0]:.4f}, "
+                f"{need_x[1]:.4f}], y in [{need_y[0]:.4f}, {need_y[1]:.4f}] m (out of reach "
+                "otherwise: the tool, the camera and the height field reach all of it)"
+            )
+        return
+    if isinstance(s, FunctionSurface):
+        if not callable(s.fn):
+            raise InvalidSurfaceError(f"FunctionSurface.fn must be callable, got {s.fn!r}")
+        leaves = jax.tree.leaves((s.offset_m, s.params))
+        if any(isinstance(a, jax.core.Tracer) for a in leaves):
+            raise InvalidSurfaceError(
+                "cannot validate a surface with traced parameters; build it outside jit/vmap "
+                "or pass check=False"
+            )
+        if not np.all(np.isfinite(np.asarray(s.offset_m))):
+            raise InvalidSurfaceError(f"offset_m is not finite: {s.offset_m}")
+        one = s if not s.batch_shape else jax.tree.map(lambda a: a[0], s)
+        try:
+            h = jax.eval_shape(one.fn, jnp.zeros(()), jnp.zeros(()), *(
+                () if one.params is None else (one.params,)))  # fmt: skip
+        except Exception as e:  # the user's function: any error it raises, said as ours
+            raise InvalidSurfaceError(
+                f"fn(x, y) fails on one point: {type(e).__name__}: {e}"
+            ) from e
+        if getattr(h, "shape", None) != ():
+            raise InvalidSurfaceError(
+                f"fn(x, y) must return one height (a scalar) for one point, got shape "
+                f"{getattr(h, 'shape', type(h).__name__)}"
+            )
+        return
+    raise InvalidSurfaceError(f"not a surface: {type(s).__name__}")

@@ -67,8 +67,9 @@ def _env_columns(envs: Any, j: int, cfg: BatchConfig) -> dict[str, Any]:
     }
     for i in range(envs.q0.shape[1]):
         row[f"q0_j{i + 1}_rad"] = float(envs.q0[j, i])
-    for f in SURFACE_FIELDS:
-        row[f"surf_{f}"] = float(getattr(envs.surface, f)[j])
+    for f in SURFACE_FIELDS:  # a user's surface (FunctionSurface, GridSurface) has none: nan
+        v = getattr(envs.surface, f, None)
+        row[f"surf_{f}"] = float("nan") if v is None else float(v[j])
     return row
 
 
