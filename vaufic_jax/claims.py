@@ -42,6 +42,8 @@ import urllib.parse
 from collections.abc import Iterable, Sequence
 from typing import Any
 
+from vaufic_jax.errors import Error
+
 ROOT = pathlib.Path(__file__).resolve().parents[1]
 INDEX = "docs/results.md"
 GENERATOR = f"python -m vaufic_jax.claims --write {INDEX}"
@@ -150,8 +152,8 @@ def all_claims(root: pathlib.Path = ROOT) -> list[Claim]:
 # Checking them
 
 
-class PointerError(LookupError):
-    pass
+class PointerError(Error, ValueError):
+    """A JSON Pointer that names no value of its document."""
 
 
 def resolve_pointer(doc: Any, pointer: str) -> Any:
