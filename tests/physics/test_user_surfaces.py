@@ -420,3 +420,16 @@ def test_batch_of_grids_through_the_loop_with_camera_and_analytic_contact():
     assert tr.p_0_ee.shape == (2, 40, 3) and not tr.failed.any()
     assert np.isfinite(tr.p_0_ee).all() and np.isfinite(tr.f_true_ee).all()
     assert (tr.theta_rad[:, -1] > 0).all()  # a frame was released (after 0.3 s) and seen
+
+
+def test_reference_loop_refuses_user_surfaces_by_name():
+    from vaufic_jax import controller, robot
+    from vaufic_jax.policy import paper_policy
+    from vaufic_jax.reference import loop
+
+    args = (controller.make_params(), _paper_grid(), robot.Q_READY, paper_policy())
+    with pytest.raises(loop.ReferenceLoopError, match=r"built-in Surface.*GridSurface"):
+        loop.reference_rollout(*args, model=robot.load_model(), duration_s=0.01, contact="smooth")
+    # the height field's contact (MuJoCo C) takes it: the grid's heights, sampled
+    out = loop.reference_rollout(*args, model=robot.load_model(), duration_s=0.01)
+    assert np.isfinite(out["p_0_ee"]).all()

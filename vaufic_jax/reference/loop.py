@@ -180,6 +180,12 @@ def reference_rollout(
     nj = robot.N_JOINTS
     _check(q0.shape == (nj,) and bool(np.all(np.isfinite(q0))), "q0 must be a finite (7,) array")
     _check(model.nv == nj and model.nu == nj, "the reference loop expects the 7-DOF Panda scene")
+    _check(
+        contact == "mujoco" or isinstance(surface, surfaces.Surface),
+        f"the reference loop's {contact!r} contact takes a built-in Surface (the numpy twin of "
+        f"their formula), got {type(surface).__name__}: use contact='mujoco' (the height "
+        "field) or the MJX loop",
+    )
 
     m = _with_surface(model, surface)
     if smooth:
