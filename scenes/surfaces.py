@@ -32,6 +32,13 @@ Conventions (choices the paper leaves open):
   as a ramp over about one cell; the analytic surface is the sharper one. Slope and curvature
   limits apply to the surface without its step term.
 
+A user's own surface (docs/surfaces.md): `from_function(fn)`, a `FunctionSurface` with the
+height of a JAX function h(x, y) [m] (normals and curvatures by autodiff), and
+`from_grid(heights)`, a `GridSurface` through a regular height grid [m] (a C2 cubic spline:
+continuous normals and curvatures). Every function here takes any of the three
+(`AnySurface`), dispatching at trace time; the built-in `Surface` runs the formula above
+unchanged.
+
 Heights are validated when a surface is built (`validate`, called by every constructor):
 within [0, ELEVATION_M] (plus `height_tol_m` for float rounding), smooth-part slope and
 curvature within `SurfaceLimits`, feature centres inside the reachable box around the wiping

@@ -433,3 +433,23 @@ def test_reference_loop_refuses_user_surfaces_by_name():
     # the height field's contact (MuJoCo C) takes it: the grid's heights, sampled
     out = loop.reference_rollout(*args, model=robot.load_model(), duration_s=0.01)
     assert np.isfinite(out["p_0_ee"]).all()
+
+
+@pytest.mark.slow
+def test_batch_rows_of_user_surfaces():
+    """User surfaces through the batched evaluation's rows (`envs_from_surfaces` then
+    `evaluate_envs`, a program of their own): the rows carry the metrics and success, and the
+    built-in surface fields are nan."""
+    from vaufic_jax import batch, experiment, robot, rollout
+
+    g = _paper_grid()
+    other = S.from_grid(np.asarray(S.grid_heights(g)) * 0.8 + 0.004)
+    m = rollout.put_model(robot.load_model())
+    keys = np.asarray(jax.random.split(jax.random.PRNGKey(0), 2))
+    envs = batch.envs_from_surfaces(m, [g, other], experiment.StartPose(), keys, kind="mixed")
+    cfg = batch.BatchConfig(n=2, vision="oracle", duration_s=0.3, chunk_size=2)
+    rows, summary = batch.evaluate_envs(envs, cfg, progress=False)
+    assert [r["index"] for r in rows] == [0, 1]
+    assert all(not r["setup_failed"] and not r["failed"] for r in rows)
+    assert all(r["impact_peak_n"] > 10 for r in rows) and summary["counts"]["n_run"] == 2
+    assert all(math.isnan(r["surf_offset_m"]) for r in rows)

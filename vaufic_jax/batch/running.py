@@ -108,7 +108,10 @@ def _prepare_program(cache: ProgramCache, config: BatchConfig, size: int):
 def _run_program(cache: ProgramCache, config: BatchConfig, size: int, env_shapes, arg_shapes):
     devices = config.resolved_devices()
     loop = config.loop_config()
-    key = ("run", loop, devices, size)
+    # the environments' form too: a user's surface (FunctionSurface, GridSurface) is
+    # another program than the built-in Surface the prepared environments carry
+    key = ("run", loop, devices, size, jax.tree.structure(env_shapes),
+           tuple(jax.tree.leaves(env_shapes)))  # fmt: skip
     m = cache.model()
     policy = paper_policy()
     batch, repl = shardings(devices)
@@ -149,7 +152,9 @@ def _pad(a: np.ndarray, size: int) -> np.ndarray:
 class _Programs:
     """The compiled prepare/run pair and their replicated arguments for one config."""
 
-    def __init__(self, config: BatchConfig, cache: ProgramCache, *, prepare: bool) -> None:
+    def __init__(
+        self, config: BatchConfig, cache: ProgramCache, *, prepare: bool, env_shapes: Any = None
+    ) -> None:
         self.config = config
         self.size = config.rounded_chunk()
         self.devices = config.resolved_devices()
@@ -160,13 +165,14 @@ class _Programs:
         self.args = jax.device_put((params, observer, lim), repl)
         t0 = time.perf_counter()
         prep_key, prep_lower = _prepare_program(cache, config, self.size)
-        env_shapes = jax.eval_shape(
-            lambda: environments.make_envs(
-                cache.model(), jnp.uint32(0), jnp.zeros(self.size, jnp.int32),
-                kinds=tuple(config.kinds), start_jitter=config.start_jitter,
-                contact=config.contact, smooth_contact=config.smooth_contact,
-            )
-        )  # fmt: skip
+        if env_shapes is None:  # the prepared environments' (a built-in Surface)
+            env_shapes = jax.eval_shape(
+                lambda: environments.make_envs(
+                    cache.model(), jnp.uint32(0), jnp.zeros(self.size, jnp.int32),
+                    kinds=tuple(config.kinds), start_jitter=config.start_jitter,
+                    contact=config.contact, smooth_contact=config.smooth_contact,
+                )
+            )  # fmt: skip
         run_key, run_lower = _run_program(cache, config, self.size, env_shapes, _shapes(self.args))
         jobs = {"run": (run_key, run_lower)}
         if prepare:
@@ -345,15 +351,18 @@ def evaluate_envs(
     progress: bool = True,
     on_rows: Callable[[list[dict[str, Any]]], None] | None = None,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """`evaluate` on given environments (e.g. `environments.envs_from_surfaces`): the same
-    run program, chunks and rows; config.n, seed, kinds and jitter are not used."""
+    """`evaluate` on given environments (e.g. `environments.envs_from_surfaces`, whose
+    surfaces may be a user's: `FunctionSurface`, `GridSurface`): the same run program (for
+    a user's surface, one of its own), chunks and rows; config.n, seed, kinds and jitter are
+    not used."""
     t0 = time.perf_counter()
     config.validate()
     host = jax.device_get(envs)
     idx = check_indices(np.asarray(host.index), None)
     cache = ProgramCache() if cache is None else cache
-    programs = _Programs(config, cache, prepare=False)
-    size = programs.size
+    size = config.rounded_chunk()
+    env_shapes = _shapes(jax.tree.map(lambda a: _pad(np.asarray(a)[:size], size), host))
+    programs = _Programs(config, cache, prepare=False, env_shapes=env_shapes)
     chunks = []
     for k, i in enumerate(range(0, len(idx), size)):
         part = jax.tree.map(lambda a, i=i: _pad(np.asarray(a)[i : i + size], size), host)
