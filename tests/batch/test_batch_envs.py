@@ -258,6 +258,7 @@ def test_ik_restarts_in_solve_iks_order(model, k):
     robot.solve_ik(cm, *target, restarts=k)
 
 
+@pytest.mark.slow
 def test_unreachable_and_touching_starts_are_flagged(model, sampled):
     """A start pose out of reach, and one inside the surface, are flagged per environment
     (setup_code), the others are unaffected; the C check (mj_forward's ncon) agrees."""
@@ -284,6 +285,7 @@ def test_unreachable_and_touching_starts_are_flagged(model, sampled):
     assert d.ncon > 0 and e.start_pad_clearance_m[2] < 0
 
 
+@pytest.mark.slow
 def test_smooth_contact_start_check_uses_the_smooth_pad(model, sampled):
     """With contact="smooth" the start check is the smooth model's pad face on the analytic
     surface: 4 mm inside is flagged, the paper's start (15 mm above) is not, and the

@@ -44,6 +44,7 @@ def reference(tmp_path_factory, cache):
     return out, res
 
 
+@pytest.mark.slow
 def test_uninterrupted_run_writes_its_files_and_marks_itself_complete(reference):
     out, res = reference
     assert res.state == "new" and [r["index"] for r in res.rows] == list(range(5))
@@ -89,6 +90,7 @@ def _stop_at_write(monkeypatch, name: str):
 @pytest.mark.parametrize(
     "stop", ["before_any_chunk", "after_chunk_0", "after_chunk_1", "after_summary"]
 )
+@pytest.mark.slow
 def test_a_stopped_run_resumes_to_the_uninterrupted_rows(
     tmp_path, monkeypatch, cache, reference, stop
 ):
@@ -116,6 +118,7 @@ def test_a_stopped_run_resumes_to_the_uninterrupted_rows(
     assert again.state == "done" and again.rows is None  # nothing left to do
 
 
+@pytest.mark.slow
 def test_another_run_into_the_folder_is_refused_and_force_replaces_it(tmp_path, cache, reference):
     out = tmp_path / "run"
     batch.evaluate_to(out, CFG, cache=cache, progress=False)

@@ -147,6 +147,7 @@ def _max_rel(a, b):
     return np.abs(a - b).max() / max(np.abs(b).max(), 1.0)
 
 
+@pytest.mark.slow
 def test_same_fields_as_trajectory(short):
     mj, ref = short
     assert set(ref) == set(mj)
@@ -155,6 +156,7 @@ def test_same_fields_as_trajectory(short):
     assert not ref["failed"] and not mj["failed"]
 
 
+@pytest.mark.slow
 def test_free_flight_agrees_to_rounding(short):
     mj, ref = short
     k_mj, k_ref = _first_contact(mj), _first_contact(ref)
@@ -175,6 +177,7 @@ def test_free_flight_agrees_to_rounding(short):
     assert mj["S_tf_j"][free].min() < mj["S_tf_j"][0] - 0.1
 
 
+@pytest.mark.slow
 def test_impact_and_settling_stay_close(short):
     mj, ref = short
     t = mj["t_s"]
@@ -186,6 +189,7 @@ def test_impact_and_settling_stay_close(short):
         np.testing.assert_allclose(ref[k][w], mj[k][w], atol=IMPACT_ENERGY_ATOL_J)
 
 
+@pytest.mark.slow
 def test_steady_contact_and_summary_metrics(short):
     mj, ref = short
     w = mj["t_s"] >= STEADY_FROM_S
@@ -242,6 +246,7 @@ def _assert_loops_agree(mj, ref, tol: _Agreement):
         np.testing.assert_allclose(ref[k], mj[k], atol=tol.energy_atol_j)
 
 
+@pytest.mark.slow
 def test_smooth_contact_loops_agree_through_impact():
     """contact="smooth", 2 s from free flight through the impact into steady pressing."""
     _assert_loops_agree(*_run_both(2.0, 1, contact="smooth"), SMOOTH)
@@ -269,6 +274,7 @@ def test_smooth_contact_loops_agree_with_velocity_error_damping():
     assert np.all(motion(mj) < 0.9 * motion(paper)), (motion(mj), motion(paper))
 
 
+@pytest.mark.slow
 def test_mujoco_analytic_loops_agree_through_impact():
     """contact="mujoco_analytic", 2 s from free flight through the impact."""
     _assert_loops_agree(*_run_both(2.0, 1, contact="mujoco_analytic"), ANALYTIC)

@@ -73,6 +73,7 @@ def test_table_and_config_validation():
             rollout.LoopConfig(smooth_contact=P.__class__(**bad)).validate()
 
 
+@pytest.mark.slow
 def test_static_load_balances_and_compression_is_calibrated():
     """Aligned pad on a flat surface: the normal force is the sum of the points' springs,
     no lateral force, no moment; 15 N compresses it by k^-1 15 N within the activation."""
@@ -292,6 +293,7 @@ def _settled_compression(contact_name):
     )
 
 
+@pytest.mark.slow
 def test_static_compression_matches_the_mujoco_pad_in_the_closed_loop():
     """The calibration, measured: the robot pushes 15 N onto a flat surface with each
     contact model (C reference loop); the settled compressions agree within 20 %."""
@@ -430,6 +432,7 @@ def test_jax_and_numpy_models_agree_deep_in_a_steps_wall():
 CHATTER = pathlib.Path(__file__).resolve().parents[2] / "experiments/studies/chatter/chatter.py"
 
 
+@pytest.mark.slow
 def test_chatter_cli_rejects_bad_vary_gains_and_omega(tmp_path):
     for bad in (["--vary", "damping_ratio@7=3"], ["--vary", "nope=1"], ["--gains", "nofile"]):
         cmd = [sys.executable, str(CHATTER), "--out", str(tmp_path), *bad]

@@ -267,6 +267,7 @@ def _states(model, rng):
     return out
 
 
+@pytest.mark.slow
 def test_mjx_matches_c(model, mjx_fns):
     mx, forward, sim, _ = mjx_fns
     for name, q, qd, ctrl in _states(model, np.random.default_rng(2)):

@@ -88,6 +88,7 @@ def test_warp_filter_drops_only_the_missing_warp_lines():
     )
 
 
+@pytest.mark.slow
 def test_float64_when_the_user_enables_x64():
     """JAX_ENABLE_X64=1, then import vaufic_jax: x64 stays on, and a controller step and a
     0.05 s rollout of the whole loop run in float64 (no scan-carry dtype mismatch)."""

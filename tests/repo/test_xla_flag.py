@@ -53,6 +53,7 @@ def test_user_choice_respected():
     assert out.stdout.strip() == "--xla_cpu_use_fusion_emitters=true"
 
 
+@pytest.mark.slow
 @pytest.mark.skipif(jax.default_backend() != "cpu", reason="the slowdown is XLA:CPU's")
 def test_batched_cpu_rollout_is_not_slow():
     """Per-env cost of a batch-8 scan of mjx.step vs a single-env scan, in this process."""
