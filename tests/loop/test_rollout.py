@@ -44,6 +44,7 @@ def setup():
     return dict(cm=cm, m=m, scene=scene, traj=traj, cfg=cfg)
 
 
+@pytest.mark.slow
 def test_split_step_equals_mjx_step(setup):
     """fwd_position, fwd_velocity, (controller), fwd_actuation, fwd_acceleration, solve,
     euler is mjx.step's work: same next state for the same ctrl, here in contact."""

@@ -379,6 +379,7 @@ def test_gravity_compensation_holds_pose_c(model):
         assert np.all(np.abs(d.qfrc_bias) < 0.8 * robot.JOINT_TORQUE_LIMITS_NM)
 
 
+@pytest.mark.slow
 def test_gravity_compensation_holds_pose_mjx(model, mjx_fns):
     mx, _, sim, _ = mjx_fns
     for q in _hold_poses(model):

@@ -111,6 +111,7 @@ def press(scene):
     return mx, d_end, jax.tree.map(np.asarray, trace)
 
 
+@pytest.mark.slow
 def test_observer_wrench_converges_to_ground_truth(press):
     _, _, tr = press
     sl = slice(-AVG_STEPS, None)
@@ -130,6 +131,7 @@ def test_observer_wrench_converges_to_ground_truth(press):
     assert np.abs(tr["f_obs_ee"][:5]).max() < OBS_VS_TRUTH_FORCE_N
 
 
+@pytest.mark.slow
 def test_ground_truth_consistent_with_qfrc_constraint(press):
     """All contacts are on the tool body, so sum J_c^T f_c = J_ee^T (wrench on robot at ee)."""
     _, _, tr = press
@@ -138,6 +140,7 @@ def test_ground_truth_consistent_with_qfrc_constraint(press):
     np.testing.assert_allclose(tau, tr["qfrc_constraint"], atol=JT_W_VS_QFRC_NM * scale)
 
 
+@pytest.mark.slow
 def test_ground_truth_matches_c_contact_force(press, mjx_rank_promotion):
     """The last step's MJX contact forces vs C's at the same state (before that step)."""
     mx, d_end, tr = press
