@@ -15,7 +15,6 @@ DIR/cost.json (grad_over_forward_time, grad_rss_peak_gb, ... against the goal of
 """
 
 import argparse
-import dataclasses
 import json
 import pathlib
 import resource
@@ -31,16 +30,6 @@ import numpy as np
 
 from vaufic_jax import cli, controller, report, tuning
 from vaufic_jax.contact import CONTACT_MODELS
-
-
-def _setup(n: int, duration_s: float, cfg: tuning.TunerConfig, checkpoint: bool = True):
-    """n training scenes, their keys and kinds, Table I and the training loss of `cfg`."""
-    scenes, keys, kinds = tuning.scenes_from_seed(cfg.train_seed, n, stratify=cfg.stratify)
-    base = controller.make_params()
-    c = dataclasses.replace(cfg, duration_s=duration_s, checkpoint=checkpoint)
-    loss = tuning.training_loss(c, base)
-    scenes = tuning.with_reference(c, scenes, keys, base)
-    return scenes, keys, kinds, base, loss
 
 
 def _timed(fn, *args):
@@ -62,9 +51,13 @@ def child(
 ) -> dict:  # fmt: skip
     """One measurement in this process: compile, then one call. names: the tuned parameters
     (None: the tuner's default)."""
-    cfg = tuning.TunerConfig(contact=contact)
-    cfg = cfg if names is None else dataclasses.replace(cfg, names=names).validate()
-    scenes, keys, _, base, loss = _setup(n, duration_s, cfg, checkpoint)
+    tuned = {} if names is None else {"names": names}
+    cfg = tuning.TunerConfig(
+        contact=contact, n_train=n, duration_s=duration_s, checkpoint=checkpoint, **tuned
+    ).validate()
+    base = controller.make_params()
+    scenes, keys = tuning.training_data(cfg, base)  # the tuner's own training set
+    loss = tuning.training_loss(cfg, base)
     theta = tuning.from_params(base, cfg.names)
     rss0 = _rss_gb()
     if mode == "forward":
