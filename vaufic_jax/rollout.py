@@ -397,14 +397,23 @@ def rollout(
     carry = init_carry(params, scene, policy, key, m, config)
     block = make_block(params, scene, policy, key, m, config)
     n_blocks = config.n_steps // config.record_every
-    if config.truncate_steps:
-        every = config.truncate_steps // config.record_every
-
-        def body(c, i):
-            cut = (i > 0) & (i % every == 0)
-            return block(jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x), c))
-
-        carry, recs = jax.lax.scan(body, carry, jnp.arange(n_blocks))
-    else:
-        carry, recs = jax.lax.scan(lambda c, _: block(c), carry, None, length=n_blocks)
+    carry, recs = scan_blocks(block, carry, n_blocks, config.truncate_steps // config.record_every)
     return finish(recs, scene, carry)
+
+
+def scan_blocks(block, carry, n_blocks: int, cut_every: int = 0):
+    """`lax.scan` of `block(carry) -> (carry, record)` over n_blocks blocks; returns
+    (final carry, records stacked on a leading (n_blocks,) axis).
+
+    cut_every > 0: truncated backpropagation. Before blocks cut_every, 2 cut_every, ... the
+    carry passes through `stop_gradient`, so a gradient flows within each window of
+    cut_every blocks but not from one window into the next; the values are unchanged.
+    """
+    if not cut_every:
+        return jax.lax.scan(lambda c, _: block(c), carry, None, length=n_blocks)
+
+    def body(c, i):
+        cut = (i > 0) & (i % cut_every == 0)
+        return block(jax.tree.map(lambda x: jnp.where(cut, jax.lax.stop_gradient(x), x), c))
+
+    return jax.lax.scan(body, carry, jnp.arange(n_blocks))

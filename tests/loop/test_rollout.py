@@ -131,35 +131,64 @@ def test_vision_is_held_until_its_latency(setup):
     assert np.all(tr.theta_rad[(k >= 300) & (k < 320)] > np.radians(0.5))
 
 
-@pytest.mark.slow
-def test_truncated_backprop_cuts_the_gradient_only_between_windows(setup):
-    """truncate_steps: the same forward values; the gradient of a loss on the first window
-    is the full one, that of the second window loses what flows in through its start."""
-    cfg = rollout.LoopConfig(duration_s=0.06, vision="oracle", record_every=10)
-    cut = cfg.replace(truncate_steps=30)
-    # Float64: the full and the truncated loop are two XLA programs whose float32 rounding
-    # differs by CPU-dependent ulps; in float64 those are ~1e-16, and 60 free-flight steps
-    # (no contact before ~0.1 s) do not amplify them much (float32: seen 1 ulp apart): 1e-10.
+def test_truncated_backprop_cuts_the_gradient_only_between_windows():
+    """scan_blocks with cut_every: the same values; the gradient of a loss on the first
+    window is the full one, that of the second loses what flows in through its start.
+    A scalar loop x <- a x + u (3 steps a block, windows of 2 blocks), float64, where the
+    gradients are closed-form: d x_k / d u = sum_{j<k} a^j, and after the cut only the steps
+    inside the window count."""
+    a, steps, n_blocks, cut_every = 0.9, 3, 4, 2
+
+    def block(x, u):
+        x = jax.lax.fori_loop(0, steps, lambda _, x: a * x + u, x)
+        return x, x
+
     with jax.enable_x64(True):
-        m = rollout.put_model(robot.load_model(solver_iterations=1))  # reverse mode: 1 iteration
-        scene = jax.tree.map(lambda a: jnp.asarray(a, jnp.float64), setup["scene"])
 
-        def window_losses(log_k, config):
-            p = controller.make_params()
-            p = p.replace(K_max_ee=p.K_max_ee.at[:3].set(jnp.exp(log_k)))
-            tr = rollout.rollout(
-                p, scene, paper_policy(), jax.random.PRNGKey(0), model=m, config=config
-            )
-            e = jnp.sum((tr.p_0_ee - tr.p_0_d) ** 2, axis=-1) + jnp.sum(tr.tau_nm**2, axis=-1)
-            return jnp.stack([e[:3].sum(), e[3:].sum()]), e
+        def window_losses(u, x0, cut):
+            _, xs = rollout.scan_blocks(lambda x: block(x, u), x0, n_blocks, cut)
+            return jnp.stack([xs[:cut_every].sum(), xs[cut_every:].sum()]), xs
 
-        f = jax.jit(jax.jacrev(window_losses, has_aux=True), static_argnums=1)
-        (g_full, e_full), (g_cut, e_cut) = (f(jnp.log(500.0), c) for c in (cfg, cut))
-        g_full, e_full, g_cut, e_cut = (np.asarray(a) for a in (g_full, e_full, g_cut, e_cut))
-        assert e_full.dtype == np.float64
-    np.testing.assert_allclose(e_cut, e_full, rtol=1e-10)
-    np.testing.assert_allclose(g_cut[0], g_full[0], rtol=1e-10)
-    assert np.isfinite(g_cut[1]) and abs(g_cut[1] - g_full[1]) > 1e-3 * abs(g_full[1])
+        x0, u = jnp.float64(2.0), jnp.float64(0.5)
+        (g_full, xs_full), (g_cut, xs_cut) = (
+            jax.jacrev(window_losses, argnums=(0, 1), has_aux=True)(u, x0, c)
+            for c in (0, cut_every)
+        )
+    np.testing.assert_array_equal(xs_cut, xs_full)  # the values are untouched
+    du_full = [sum(a**j for j in range(steps * (b + 1))) for b in range(n_blocks)]
+    np.testing.assert_allclose(g_full[0][0], sum(du_full[:2]), rtol=1e-12)
+    np.testing.assert_allclose(g_full[0][1], sum(du_full[2:]), rtol=1e-12)
+    # window 2 restarts its sensitivity: d x_k / d u counts the steps since the cut only
+    du_cut = [sum(a**j for j in range(steps * (b + 1))) for b in range(cut_every)]
+    np.testing.assert_allclose(g_cut[0][0], g_full[0][0], rtol=1e-12)
+    np.testing.assert_allclose(g_cut[0][1], sum(du_cut), rtol=1e-12)
+    assert float(g_cut[1][1]) == 0.0 and float(g_full[1][1]) > 0.0  # x0 reaches window 2 no more
+    np.testing.assert_allclose(g_cut[1][0], g_full[1][0], rtol=1e-12)
+
+
+def test_the_loop_cuts_every_truncate_steps_over_record_every_blocks(monkeypatch):
+    """rollout hands scan_blocks truncate_steps / record_every (traced abstractly: no compile)."""
+    seen = []
+
+    def spy(block, carry, n_blocks, cut_every=0):
+        seen.append((n_blocks, cut_every))
+        raise _Traced
+
+    class _Traced(Exception):
+        pass
+
+    monkeypatch.setattr(rollout, "scan_blocks", spy)
+    surf = surfaces.paper_surface()
+    cm = experiment.model_for(surf)
+    scene, m = experiment.make_scene(cm, surf), rollout.put_model(cm)
+    cfg = rollout.LoopConfig(duration_s=0.06, vision="oracle", record_every=10, truncate_steps=30)
+    with pytest.raises(_Traced):
+        jax.eval_shape(
+            lambda p: rollout.rollout(p, scene, paper_policy(), jax.random.PRNGKey(0), model=m,
+                                      config=cfg),
+            controller.make_params(),
+        )  # fmt: skip
+    assert seen == [(6, 3)]
     with pytest.raises(rollout.LoopConfigError, match="truncate_steps"):
         cfg.replace(truncate_steps=15).validate()
 

@@ -1,6 +1,7 @@
 """The tuner's loss through the whole MJX loop (slow): its gradient against central finite
-differences, float32 against float64, forward against reverse mode, CMA-ES on the real loop,
-and the held-out evaluation in the C reference loop against the MJX loop.
+differences, float32 against float64, forward against reverse mode, CMA-ES on the real loop
+(a contact ensemble), and the held-out evaluation in the C reference loop against the MJX
+loop.
 
 Gradient reference: float32 finite differences of the loop are useless in contact (the
 float32 loss jumps by ~0.5 % between parameters 3e-3 apart in log space: rounding is
@@ -63,7 +64,7 @@ def _rollout_x64(params, scene, policy, key, *, model, config):
     carry = _f64(rollout.init_carry(params, scene, policy, key, m, config))
     block = rollout.make_block(params, scene, policy, key, m, config)
     n_blocks = config.n_steps // config.record_every
-    carry, recs = jax.lax.scan(lambda c, _: block(c), carry, None, length=n_blocks)
+    carry, recs = rollout.scan_blocks(block, carry, n_blocks)
     return rollout.finish(recs, scene, carry)
 
 
@@ -151,12 +152,12 @@ def test_forward_mode_gradient_through_the_loop_equals_reverse_mode(grad_setup, 
 
 @pytest.mark.slow
 def test_cmaes_contact_ensemble_through_the_real_loop(tmp_path: pathlib.Path):
-    """One generation under the smooth and MuJoCo contact with the exact law: at Table I
-    each model's terms are its own reference (Table I under that model), the loss the mean
-    of the models' relative losses, and a generation counts candidates x curvatures x models
-    rollouts."""
+    """Two generations of 4 candidates x 2 curvatures x 0.2 s under the smooth and MuJoCo
+    contact with the exact law, one vmapped call per generation. At Table I each model's
+    terms are its own reference (Table I under that model), the loss the mean of the models'
+    relative losses, and a generation counts candidates x curvatures x models rollouts."""
     cfg = tuning.TunerConfig(
-        method="cmaes", steps=1, n_train=2, duration_s=0.3, vision="oracle", population=3,
+        method="cmaes", steps=2, n_train=2, duration_s=0.2, vision="oracle", population=4,
         contact=("smooth", "mujoco"), train_exact=True, n_heldout=0,
     )  # fmt: skip
     scenes, keys = tuning.training_data(cfg)
@@ -174,26 +175,17 @@ def test_cmaes_contact_ensemble_through_the_real_loop(tmp_path: pathlib.Path):
         per_model.append(tuning.loss.weighted(scored, cfg.loss))
     np.testing.assert_allclose(info["loss"][0], np.mean(per_model, axis=0), rtol=1e-5)
     np.testing.assert_allclose(loss[0], np.mean(per_model), rtol=1e-5)
-    res = tuning.tune(cfg, tmp_path, progress=False, population_value=f, data=(scenes, keys))
-    assert res.history[0]["pop_n_ok"] == [2, 2, 2]
-    assert res.history[0]["rollouts"] == 3 * 2 * 2  # candidates x curvatures x models
-    assert {"impact@smooth", "impact@mujoco"} <= set(res.history[0]["terms"])
-
-
-@pytest.mark.slow
-def test_cmaes_real_loop_end_to_end(tmp_path: pathlib.Path):
-    """Two generations of 4 candidates x 2 curvatures x 0.2 s through the training loop, in
-    one vmapped call per generation (the compile is most of the ~1 min)."""
-    cfg = tuning.TunerConfig(
-        method="cmaes", steps=2, n_train=2, duration_s=0.2, vision="oracle", population=4
-    )
+    # As a user runs it: tune builds its own data and population call (the same programs,
+    # from the persistent compile cache).
     res = tuning.tune(cfg, tmp_path, progress=False)
     assert [h["step"] for h in res.history] == [0, 1]
     for h in res.history:
         assert len(h["pop_loss"]) == 4 and h["pop_n_ok"] == [2, 2, 2, 2]
         assert np.all(np.isfinite(h["pop_loss"])) and h["loss"] == min(h["pop_loss"])
-    assert res.history[-1]["rollouts"] == 2 * 4 * 2
     assert len(set(res.history[0]["pop_loss"])) == 4  # the candidates differ
+    assert res.history[0]["rollouts"] == 4 * 2 * 2  # candidates x curvatures x models
+    assert res.history[-1]["rollouts"] == 2 * 4 * 2 * 2
+    assert {"impact@smooth", "impact@mujoco"} <= set(res.history[0]["terms"])
     doc = json.loads((tmp_path / "checkpoint" / "params.json").read_text())
     assert doc["step"] == 2 and doc["config"]["method"] == "cmaes"
     tuning.from_params(res.best_params, cfg.names)  # inside the box
