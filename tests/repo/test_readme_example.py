@@ -71,11 +71,11 @@ import vaufic_jax
 vaufic_jax.enable_compile_cache()
 from vaufic_jax import controller, tuning
 
-# optimize_gains.py --quick: 2 training curvatures x 3 s, 4 adam steps; 2 held out x 5 s
+# a demonstration: 2 training curvatures x 1 s, 3 adam steps; 2 held out x 3 s
 config = vaufic_jax.TunerConfig(
-    n_train=2, duration_s=3.0, steps=4, n_heldout=2, eval_duration_s=5.0
+    n_train=2, duration_s=1.0, steps=3, n_heldout=2, eval_duration_s=3.0
 )
-result = vaufic_jax.tune(config, pathlib.Path("runs/tune_quick"), resume=True)
+result = vaufic_jax.tune(config, pathlib.Path("runs/tune_demo"), resume=True)
 held = tuning.heldout(config, {"table1": controller.make_params(), "tuned": result.best_params})
 for metric in ("force_true_rmse_settled_n", "motion_mae_x_mm", "impact_peak_n"):
     before, after = (held[c]["summary"][metric]["mean"] for c in ("table1", "tuned"))
@@ -147,7 +147,7 @@ def test_readme_batch_example_runs(tmp_path, monkeypatch):
 def test_readme_tune_example_runs(tmp_path, monkeypatch):
     ns = _run("tune", tmp_path, monkeypatch)
     result, held = ns["result"], ns["held"]
-    assert len(result.history) == 4 and math.isfinite(result.history[result.best_step]["loss"])
-    assert (tmp_path / "runs" / "tune_quick" / "checkpoint").is_dir()
+    assert len(result.history) == 3 and math.isfinite(result.history[result.best_step]["loss"])
+    assert (tmp_path / "runs" / "tune_demo" / "checkpoint").is_dir()
     for c in ("table1", "tuned"):
         assert math.isfinite(held[c]["summary"]["force_true_rmse_settled_n"]["mean"])
