@@ -92,11 +92,19 @@ class Result:
 
 
 def claim_docs(root: pathlib.Path = ROOT) -> list[pathlib.Path]:
-    """The Markdown files whose claims are checked (sorted, those that exist)."""
+    """The Markdown files whose claims are checked (sorted, those that exist; in a checkout
+    only those git tracks, so the index is the same in a fresh clone)."""
     docs = [root / "README.md"]
     docs += sorted((root / "docs").rglob("*.md"))
     docs += sorted((root / "experiments" / "studies").glob("*/README.md"))
-    return [p for p in docs if p.is_file() and p.resolve() != (root / INDEX).resolve()]
+    tracked = tracked_files(root)
+    return [
+        p
+        for p in docs
+        if p.is_file()
+        and p.resolve() != (root / INDEX).resolve()
+        and (tracked is None or p.resolve().relative_to(root.resolve()).as_posix() in tracked)
+    ]
 
 
 def _prose(lines: Iterable[str]) -> Iterable[tuple[int, str]]:
