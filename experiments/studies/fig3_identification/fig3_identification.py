@@ -48,6 +48,9 @@ from vaufic_jax.policy import paper_policy
 
 DURATION_S = 20.0
 RECORD_EVERY = 10  # 10 ms samples
+# rho_frc "decreases, particularly when the robot moves down": its mean where the tool
+# descends below its mean where it climbs by more than this
+DESCENT_MARGIN = 0.02
 WIPING_FROM_S = 5.0  # "Subsequently": after the 0-5 s alignment the description speaks of
 
 # The paper's description of its Fig. 3 (Sec. IV), one check each (`checks`).
@@ -58,8 +61,8 @@ DESCRIPTION = {
     "realign_mid_run": "the robot adjusts its posture to align with the contact when rho_align "
     "is zero (here: a re-alignment rotation starts after 5 s)",
     "rho_frc_falls_descending": "rho_frc decreases, particularly when the robot moves down the "
-    "surface due to the margin delta_c (here: below 0.9 after 5 s, lower on average where the "
-    "tool descends than where it climbs)",
+    "surface due to the margin delta_c (here: below 0.9 after 5 s, lower on average by more than "
+    "0.02 where the tool descends than where it climbs)",
     "rho_frc_recovers": "increasing rho_frc to one such as at approximately around 7 s (here: "
     "back to >= 0.99 after its lowest point)",
     "motion_within_paper": "absolute mean error of 9, 8 and 4 mm ... root mean square errors "
@@ -310,7 +313,10 @@ def score(tr: dict[str, np.ndarray], params: controller.ControllerParams) -> dic
         "rho_align_dips_mid_run": bool(np.any(ra[after_full] < 0.5)),
         "realign_mid_run": len(mid) > 0,
         "rho_frc_falls_descending": bool(
-            rf_min < 0.9 and desc.any() and climb.any() and rf[desc].mean() < rf[climb].mean()
+            rf_min < 0.9
+            and desc.any()
+            and climb.any()
+            and rf[desc].mean() < rf[climb].mean() - DESCENT_MARGIN
         ),
         "rho_frc_recovers": bool(rf_min < 0.9 and recovered),
         "motion_within_paper": all(
@@ -424,9 +430,9 @@ def plot_checks(rows: list[dict[str, Any]], path: pathlib.Path) -> None:
 
     names = list(CHECK_LABELS)
     grid_ = np.array([[r["checks"][k] for k in names] for r in rows], float)
-    fig, ax = plt.subplots(figsize=(9.5, 0.24 * len(rows) + 1.6), constrained_layout=True)
+    fig, ax = plt.subplots(figsize=(11.5, 0.24 * len(rows) + 1.6), constrained_layout=True)
     ax.imshow(grid_, cmap="RdYlGn", vmin=-0.3, vmax=1.3, aspect="auto")
-    ax.set_xticks(range(len(names)), [CHECK_LABELS[k] for k in names], fontsize=7)
+    ax.set_xticks(range(len(names)), [CHECK_LABELS[k] for k in names], fontsize=6.5)
     ax.xaxis.tick_top()
     labels = [
         f"{r['variant']['name']}  (C max {r['wiping']['C_max']:.2f} / C_m "
