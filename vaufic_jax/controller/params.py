@@ -48,6 +48,9 @@ class ControllerParams:
     valve_band_j: jnp.ndarray  # () width of the sigma / kappa ramps at the tank limits [J] (ours)
     realign_T_s: jnp.ndarray  # () duration T of the rotation low-pass (eq. zeta) [s] (ours)
     realign_rho: jnp.ndarray  # () rho_align at or below which the robot re-aligns (ours)
+    # A gain schedule (`controller.schedule.Schedule`, issue 28): the gains above become
+    # functions of what the controller senses. None (the default): the fixed gains, Table I.
+    schedule: Any = None
 
     @property
     def S_ti_0_j(self) -> jnp.ndarray:

@@ -14,6 +14,12 @@ rho_align = 0.
 Outside the paper, `ControllerOptions.damp_velocity_error` adds the feed-forward damping
 D_t xdot_d,t to the guarded variable port (module `params`, ControllerOptions):
     f^ee = ... - D xdot + sigma_i (-rho_align K_max,t x~ + D_t xdot_d,t) + ...
+With a gain schedule (`params.schedule`, module `schedule`, issue 28) the gains of step k
+are the fixed ones times exp(r[k]), r the schedule's rate-limited residual, updated at the
+end of the step from that step's signals; `params.schedule = None` traces none of it.
+K_var(t) = rho_align(t) K_max,t(t) then varies through both factors, and the impedance
+tank still pays the port's whole power xdot^T sigma_i f_var,req (the variable spring is a
+port, not a storage: module `tanks`), which is where 1/2 x~^T dK_var/dt x~ goes.
 """
 
 import jax
@@ -21,8 +27,9 @@ import jax.numpy as jnp
 
 from vaufic_jax import so3
 from vaufic_jax._pytree import array_args, pytree_dataclass
-from vaufic_jax.controller import monitor, realign, shaping, tanks, ufic
+from vaufic_jax.controller import monitor, realign, schedule, shaping, tanks, ufic
 from vaufic_jax.controller.params import ControllerOptions, ControllerParams
+from vaufic_jax.controller.schedule import ScheduleState
 from vaufic_jax.policy import WipingPolicy
 
 _TRANS = jnp.array([1.0, 1.0, 1.0, 0.0, 0.0, 0.0])
@@ -36,6 +43,7 @@ class ControllerState:
     S_ti_j: jnp.ndarray  # () impedance tank energy [J]
     S_tf_j: jnp.ndarray  # () force tank energy [J]
     realign: realign.RealignState
+    schedule: ScheduleState | None = None  # with params.schedule: its residual
 
 
 @pytree_dataclass
@@ -104,6 +112,7 @@ def init(
         realign=realign.init(
             p_0_ee, R_0_ee, policy.motion_ee(jnp.asarray(0.0))[:3], params.realign_T_s
         ),
+        schedule=None if params.schedule is None else schedule.init_state(params.schedule, dtype),
     )
 
 
@@ -120,6 +129,13 @@ def step(
     """One control step: (tau (nv,) [N m], next state, info). See the module docstring."""
     sm = options.smoothing
     s = sensed
+    sched = params.schedule
+    if sched is not None:  # this step's gains: the fixed ones times exp(r)
+        fixed = params
+        sched_state = state.schedule
+        if sched_state is None:
+            sched_state = schedule.init_state(sched, s.p_0_ee.dtype)
+        params = schedule.apply(sched, fixed, sched_state.r)
     R = s.R_0_ee
     t = s.t_s
     rho = state.rho_align if options.adaptive_stiffness else jnp.ones_like(state.rho_align)
@@ -211,12 +227,21 @@ def step(
     f_cmd_ee = f_const + f_var + f_force
     tau = s.J_0_ee.T @ _blk(R, f_cmd_ee) + s.tau_bias
 
+    new_sched = None
+    if sched is not None:  # the next step's residual, from this step's signals
+        phi = schedule.features(
+            l_s=l_s, theta=theta, C=C, h=h, rho_align=rho, rho_frc=r_frc,
+            f_ext_z=s.f_ext_ee[2], f_d_z=f_d_ee[2], t_s=t, t_contact_s=sched_state.t_contact_s,
+            v_t=v_ee[:3],
+        )  # fmt: skip
+        new_sched = schedule.update(sched, fixed, sched_state, phi, t, s.f_ext_ee[2], dt)
     new_state = ControllerState(
         rho_align=rho_next,
         force_integral_ee=integral,
         S_ti_j=S_ti,
         S_tf_j=S_tf,
         realign=rs,
+        schedule=new_sched,
     )
     info = ControlInfo(
         rho_align=rho,
