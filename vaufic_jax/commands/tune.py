@@ -63,6 +63,8 @@ CHOICES = {
     "eval_contact": sorted(CONTACT_MODELS),
     "estimator.name": tuning.ESTIMATORS,
     "estimator.autodiff": tuning.gradients.AUTODIFF,
+    "schedule": controller.schedule.KINDS,
+    "scene_prep": tuning.problem.SCENE_PREP,
 }
 # Values that meant "off" (None) before the flags took `none`.
 NONE_VALUES = {"backtrack": (-1,), "clip_factor": (0.0,), "truncate_s": (0.0,)}

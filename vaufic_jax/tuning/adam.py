@@ -41,11 +41,18 @@ from vaufic_jax.tuning.checkpoint import resume_from, save_checkpoint
 from vaufic_jax.tuning.config import TunerConfig, TuneResult
 from vaufic_jax.tuning.gradients import SAMPLED, make_value, make_value_and_grad
 from vaufic_jax.tuning.loss import ensemble_loss, make_loss_fn
-from vaufic_jax.tuning.params import TuningError, from_params, params_json, project, to_params
+from vaufic_jax.tuning.params import (
+    TuningError,
+    from_params,
+    params_from_values,
+    params_json,
+    project,
+    to_params,
+)
 from vaufic_jax.tuning.problem import (
     eval_config,
     eval_model,
-    scenes_from_seed,
+    scenes_for,
     train_config,
     train_model,
 )
@@ -76,7 +83,7 @@ def _search_state(theta, opt_state, loss=np.inf) -> dict:
 def training_loss(cfg: TunerConfig, base: controller.ControllerParams | None = None):
     """The training loss of `cfg` for one environment (`loss.make_loss_fn`; under several
     contact models `loss.ensemble_loss`)."""
-    base = controller.make_params() if base is None else base
+    base = cfg.base_params() if base is None else base
     fns = tuple(_contact_loss(cfg, c, base) for c in cfg.contacts)
     return fns[0] if len(fns) == 1 else ensemble_loss(fns, cfg.contacts, cfg.loss.relative)
 
@@ -97,9 +104,9 @@ def _contact_loss(cfg: TunerConfig, contact: str, base: controller.ControllerPar
 def training_data(
     cfg: TunerConfig, base: controller.ControllerParams | None = None
 ) -> tuple[Any, jax.Array]:
-    """(scenes, keys) of cfg's training set (`scenes_from_seed`), the scenes paired with
+    """(scenes, keys) of cfg's training set (`problem.scenes_for`), the scenes paired with
     Table I's terms on them where the loss is relative (`with_reference`)."""
-    scenes, keys = scenes_from_seed(cfg.train_seed, cfg.n_train, stratify=cfg.stratify)[:2]
+    scenes, keys = scenes_for(cfg.scene_prep, cfg.train_seed, cfg.n_train, cfg.stratify)[:2]
     return with_reference(cfg, scenes, keys, base), keys
 
 
@@ -111,7 +118,7 @@ def with_reference(
     model of an ensemble: (scenes, (terms per model)))."""
     if not cfg.loss.relative:
         return scenes
-    base = controller.make_params() if base is None else base
+    base = cfg.base_params() if base is None else base
     if len(cfg.contacts) > 1:  # Table I's terms under each model (`loss.ensemble_loss`)
         refs = tuple(
             with_reference(dataclasses.replace(cfg, contact=c), scenes, keys, base)[1]
@@ -152,7 +159,7 @@ def tune_adam(
     """
     cfg.validate()
     ckpt = pathlib.Path(out_dir) / "checkpoint"
-    base = controller.make_params()
+    base = cfg.base_params()
     scenes, keys = data if data is not None else training_data(cfg, base)
     if value_and_grad is None:
         value_and_grad = make_value_and_grad(
@@ -239,7 +246,7 @@ def tune_adam(
     if bar is not None:
         bar.close()
     best = best_entry(history, n)
-    best_params = controller.make_params(**best["params"]) if best else to_params(theta, base)
+    best_params = params_from_values(best["params"]) if best else to_params(theta, base)
     return TuneResult(
         theta, to_params(theta, base), history, compile_s, step0,
         best["step"] if best else step0, best_params,

@@ -27,7 +27,7 @@ import numpy as np
 from vaufic_jax.controller import ControllerParams
 from vaufic_jax.outputs import diff_fields, dumps, fsync_dir, fsync_file, provenance
 from vaufic_jax.tuning.config import TunerConfig
-from vaufic_jax.tuning.params import Theta, TuningError, params_json, to_params
+from vaufic_jax.tuning.params import SCHEDULE, Theta, TuningError, params_json, to_params
 
 FILES = ("params.json", "state.npz")
 # May change on resume: the number of steps, and how the same gradient is taken.
@@ -99,6 +99,11 @@ def resume_key(config_json: dict[str, Any]) -> dict[str, Any]:
     d = json.loads(json.dumps(config_json))
     d.pop("steps", None)
     d.get("estimator", {}).pop("autodiff", None)
+    if d.get("schedule") is None:  # runs without a schedule, before the field existed too
+        d.pop("schedule", None)
+        d.pop("schedule_hidden", None)
+    if d.get("scene_prep", "python") == "python":  # the only preparation before the field
+        d.pop("scene_prep", None)
     return d
 
 
@@ -146,7 +151,8 @@ def load_checkpoint(
         )
     try:
         with np.load(path) as z:
-            theta = {n: jnp.asarray(z[f"theta/{n}"]) for n in cfg.names}
+            names = cfg.names + ((SCHEDULE,) if cfg.schedule is not None else ())
+            theta = {n: jnp.asarray(z[f"theta/{n}"]) for n in names}
             leaves = [z[k] for k in sorted(k for k in z.files if k.startswith("opt/"))]
             step = int(z["step"])
     except (OSError, EOFError, ValueError, KeyError, zipfile.BadZipFile) as e:

@@ -28,11 +28,11 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from vaufic_jax import controller, rollout
+from vaufic_jax import rollout
 from vaufic_jax.tuning.adam import best_entry, training_data, training_loss
 from vaufic_jax.tuning.checkpoint import resume_from, save_checkpoint
 from vaufic_jax.tuning.config import TunerConfig, TuneResult
-from vaufic_jax.tuning.params import Theta, params_json, project, to_params
+from vaufic_jax.tuning.params import Theta, params_from_values, params_json, project, to_params
 
 
 def make_population_value(loss_fn: Callable) -> Callable:
@@ -96,7 +96,7 @@ def tune_cmaes(
     """
     cfg.validate()
     ckpt = pathlib.Path(out_dir) / "checkpoint"
-    base = controller.make_params()
+    base = cfg.base_params()
     scenes, keys = data if data is not None else training_data(cfg, base)
     if population_value is None:
         population_value = make_population_value(training_loss(cfg, base))
@@ -170,7 +170,7 @@ def tune_cmaes(
         bar.close()
     mean = project(es.get_mean(state))
     best = best_entry(history, n)
-    best_params = controller.make_params(**best["params"]) if best else to_params(mean, base)
+    best_params = params_from_values(best["params"]) if best else to_params(mean, base)
     return TuneResult(
         mean, to_params(mean, base), history, compile_s, gen0,
         best["step"] if best else gen0, best_params,

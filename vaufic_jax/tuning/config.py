@@ -10,16 +10,20 @@ from typing import Any
 from vaufic_jax import controller
 from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.controller import ControllerParams
+from vaufic_jax.controller import schedule as schedule_mod
 from vaufic_jax.tuning.gradients import AGGREGATES, DEFAULT_TRUNCATE_S, EstimatorConfig
 from vaufic_jax.tuning.loss import LossConfig
 from vaufic_jax.tuning.params import (
     DEFAULT_NAMES,
     FORCE_NAMES,
+    SCHEDULE,
     Theta,
     TuningError,
     check_names,
     from_params,
+    make_schedule,
 )
+from vaufic_jax.tuning.problem import SCENE_PREP
 from vaufic_jax.vision.modes import IN_LOOP_MODES
 
 METHODS = ("adam", "cmaes")
@@ -91,6 +95,17 @@ class TunerConfig:
     bound_penalty: CMA-ES candidates are scored at their projection onto the box (as every
       theta is, `to_params`) plus bound_penalty * |theta - project(theta)|^2 [per log-unit^2],
       so the search distribution does not drift where the loss is flat.
+    schedule: None (fixed gains, the default) or a gain schedule's kind
+      (`controller.schedule.KINDS`: "linear", "mlp"): the gains of `names` (the rotational
+      K_max excepted) become the fixed gains times exp(r(t)), r a bounded, rate-limited
+      function of what the controller senses; its weights are theta["schedule"], tuned with
+      the fixed gains, from zero (the start is the fixed-gain run's). Issue 28.
+    schedule_hidden: the "mlp" schedule's hidden units.
+    scene_prep: how the training scenes are prepared: "python" (one IK per scene,
+      `problem.scenes_from_seed`, every committed run) or "batched" (the batch evaluation's
+      environment code on the device, `problem.scenes_batched`: seconds for hundreds; other
+      surfaces for the same seed). The held-out set stays `scenes_from_seed`'s, the one
+      every committed run was evaluated on.
     """
 
     names: tuple[str, ...] = DEFAULT_NAMES + FORCE_NAMES
@@ -125,6 +140,9 @@ class TunerConfig:
     heldout_seed: int = 1
     eval_duration_s: float = 20.0
     start: dict[str, Any] | None = None
+    schedule: str | None = None
+    schedule_hidden: int = 16
+    scene_prep: str = "python"
 
     def __post_init__(self) -> None:
         self._check(start=False)  # built valid; `start`'s values are checked by `validate`
@@ -185,7 +203,25 @@ class TunerConfig:
             raise TuningError(f"population must be 0 (default) or >= 2, got {self.population}")
         if not (self.sigma0 > 0 and self.bound_penalty >= 0):
             raise TuningError("sigma0 must be > 0 and bound_penalty >= 0")
+        if self.scene_prep not in SCENE_PREP:
+            raise TuningError(f"scene_prep must be one of {SCENE_PREP}, got {self.scene_prep!r}")
+        if self.schedule is not None:
+            if self.schedule not in schedule_mod.KINDS:
+                raise TuningError(
+                    f"schedule must be None or one of {schedule_mod.KINDS}, got {self.schedule!r}"
+                )
+            if self.schedule_hidden < 1:
+                raise TuningError(f"schedule_hidden must be >= 1, got {self.schedule_hidden}")
+            make_schedule(self.schedule, self.names, self.schedule_hidden)  # schedulable names
         return self
+
+    def base_params(self) -> ControllerParams:
+        """Table I, with a zero-residual schedule where `schedule` is set: the structure that
+        `to_params` writes theta into (a zero schedule runs Table I, bit for bit)."""
+        base = controller.make_params()
+        if self.schedule is None:
+            return base
+        return base.replace(schedule=make_schedule(self.schedule, self.names, self.schedule_hidden))
 
     @property
     def contacts(self) -> tuple[str, ...]:
@@ -204,7 +240,10 @@ class TunerConfig:
         start = self.start or {}
         if extra := sorted(set(start) - set(self.names)):
             raise TuningError(f"start sets {extra}, which are not tuned ({list(self.names)})")
-        return from_params(controller.make_params(**start), self.names)
+        theta = from_params(controller.make_params(**start), self.names)
+        if self.schedule is not None:
+            theta[SCHEDULE] = self.base_params().schedule.weights
+        return theta
 
     def population_size(self, n_dims: int) -> int:
         return self.population or default_population(n_dims)

@@ -74,6 +74,10 @@ AUTODIFF = ("auto", "reverse", "forward")
 # 2-core CPU forward mode was the faster at 4 and 10 parameters and the slower at 23, on an
 # H200 the faster at 23 (docs/tuning.md, "Cost of a gradient"); 12 lies between, not measured.
 FORWARD_MAX_PARAMS_CPU = 12
+# On a GPU forward mode up to this many: measured faster at 23 on an H200; a gain schedule's
+# 100-350 weights would push as many tangents through the loop, where one backward pass
+# costs ~5 forward ones (issue 28: reverse mode for a schedule). 32 is not measured.
+FORWARD_MAX_PARAMS_GPU = 32
 DEFAULT_TRUNCATE_S = 3.0  # the `truncated` estimator's window when none is given
 
 
@@ -125,12 +129,14 @@ class Estimate(NamedTuple):
 
 
 def resolve_autodiff(autodiff: str, n_params: int, backend: str | None = None) -> str:
-    """ "reverse" or "forward" for `autodiff` ("auto": forward on a GPU, or on other
-    backends for at most FORWARD_MAX_PARAMS_CPU parameters; backend None: JAX's default)."""
+    """ "reverse" or "forward" for `autodiff` ("auto": forward for at most
+    FORWARD_MAX_PARAMS_GPU parameters on a GPU, FORWARD_MAX_PARAMS_CPU on other backends;
+    backend None: JAX's default)."""
     if autodiff != "auto":
         return autodiff
     backend = jax.default_backend() if backend is None else backend
-    return "forward" if backend == "gpu" or n_params <= FORWARD_MAX_PARAMS_CPU else "reverse"
+    limit = FORWARD_MAX_PARAMS_GPU if backend == "gpu" else FORWARD_MAX_PARAMS_CPU
+    return "forward" if n_params <= limit else "reverse"
 
 
 def value_and_grad(loss_fn: Callable, autodiff: str = "auto") -> Callable:

@@ -112,6 +112,14 @@ def evaluate_reference(
     return evaluate_trajectories(traj, params, loss_cfg)
 
 
+def _excess_j(ledger, params: ControllerParams, i: int) -> float:
+    """Environment i's energy past both tanks [J]: max(0, S_min - the lowest level of every
+    1 kHz step), summed over the tanks (`passivity`, "excess")."""
+    lo_i = float(np.asarray(params.S_ti_min_j)) - float(ledger.impedance.min_j[i])
+    lo_f = float(np.asarray(params.S_tf_min_j)) - float(ledger.force.min_j[i])
+    return max(0.0, lo_i) + max(0.0, lo_f)
+
+
 def evaluate_trajectories(
     traj: rollout.Trajectory, params: ControllerParams, loss_cfg: LossConfig = LossConfig()
 ) -> dict[str, Any]:
@@ -122,6 +130,8 @@ def evaluate_trajectories(
     per_env = []
     for i in range(n):
         m = _scalar_metrics(metrics.trajectory_metrics(jax.tree.map(lambda a, i=i: a[i], traj)))
+        if traj.ledger is not None:  # the passivity ledger's excess (0 with the tanks)
+            m["passivity_excess_j"] = _excess_j(traj.ledger, params, i)
         for k, v in terms.items():
             m[f"loss_{k}"] = float(v[i])
         m["loss"] = float(weighted({k: v[i] for k, v in terms.items()}, loss_cfg))
@@ -151,6 +161,12 @@ def heldout(
         raise TuningError(f"loop must be mjx or reference, got {loop!r}")
     for name, params in candidates.items():
         controller.require_params(params, f"heldout(candidates[{name!r}])")
+    scheduled = [n for n, p in candidates.items() if p.schedule is not None]
+    if loop == "reference" and scheduled:
+        raise TuningError(
+            f"the C reference loop has no gain schedule (candidates {scheduled}): evaluate a "
+            "schedule in the MJX loop"
+        )
     scenes, keys, kinds = scenes_from_seed(cfg.heldout_seed, cfg.n_heldout, stratify=cfg.stratify)
     config = eval_config(
         cfg.eval_duration_s, vision or cfg.vision, contact or cfg.eval_contact,
@@ -163,24 +179,29 @@ def heldout(
             return evaluate_reference(params, scenes, config, cfg.loss)
     else:
         fn = make_rollout_batch(eval_model(), config, env_batch=cfg.env_batch)
-        t0 = time.perf_counter()
-        compiled = fn.lower(next(iter(candidates.values())), scenes, keys).compile()
-        compile_s = time.perf_counter() - t0
+        programs: dict[Any, Any] = {}  # one per parameter structure (a schedule, or none)
 
         def run(params: ControllerParams) -> dict[str, Any]:
-            return evaluate(params, scenes, keys, compiled, cfg.loss)
+            nonlocal compile_s
+            form = jax.tree.structure(params)
+            if form not in programs:
+                t0 = time.perf_counter()
+                programs[form] = fn.lower(params, scenes, keys).compile()
+                compile_s += time.perf_counter() - t0
+            return evaluate(params, scenes, keys, programs[form], cfg.loss)
 
     out: dict[str, Any] = {
         "kinds": list(kinds),
         "loop": loop,
         "contact": config.contact,
         "vision": config.vision,
-        "compile_s": compile_s,
     }
     for name, params in candidates.items():
         t1 = time.perf_counter()
+        c0 = compile_s
         out[name] = run(params)
-        out[name]["wall_s"] = time.perf_counter() - t1
+        out[name]["wall_s"] = time.perf_counter() - t1 - (compile_s - c0)
+    out["compile_s"] = compile_s
     if cfg.loss.relative and "table1" in candidates:
         for name in candidates:
             _relative_loss(out[name], out["table1"], cfg.loss)

@@ -21,6 +21,12 @@ turns negative) act on the motion error mostly through the start's re-alignment,
 rho_align sits near 0 and the desired translation is reset to the actual one every step;
 there the motion term's dL/dC_m says when that reset ends, not how well the tool tracks
 (`tuning.loss`, the `motion` term; `metrics`, "Degenerate windows").
+
+A gain schedule (`TunerConfig.schedule`, `controller.schedule`, issue 28) adds one entry,
+theta["schedule"]: the schedule's weights as one vector, unbounded (the schedule's own
+tanh keeps every scheduled gain inside `BOUNDS`), not projected. `to_params` writes it
+into `base.schedule` (so `base` must carry the schedule's structure: `make_schedule`), and
+`params_json` / `params_from_values` save and rebuild it with the fixed gains.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ import numpy as np
 
 from vaufic_jax import controller
 from vaufic_jax.controller import ControllerParams
+from vaufic_jax.controller import schedule as schedule_mod
 from vaufic_jax.errors import Error
 
 
@@ -60,7 +67,29 @@ DEFAULT_NAMES = ("K_max_ee", "C_m", "alpha", "xi", "gamma")
 FORCE_NAMES = ("K_p", "K_i", "delta_c")
 DAMPING_NAMES = ("damping_ratio",)
 
-Theta = dict[str, jax.Array]  # name -> log(value), shape () or (6,)
+Theta = dict[str, jax.Array]  # name -> log(value), shape () or (6,); SCHEDULE: weights
+SCHEDULE = "schedule"  # theta's key of a schedule's weights, and the JSON key of a schedule
+
+
+def _box(output: str) -> tuple[float, float]:
+    """(log lo, log hi) of a schedule output: its parameter's `BOUNDS` at its entry."""
+    field, idx = schedule_mod.OUTPUTS[output]
+    i = idx[0] if idx is not None else 2  # K_p, K_i: one factor, the z (force) axis's box
+    lo, hi = (float(np.broadcast_to(np.asarray(b, float), (6,))[i]) for b in BOUNDS[field])
+    return float(np.log(lo)), float(np.log(hi))
+
+
+def make_schedule(kind: str, names: Sequence[str], hidden: int = 16) -> schedule_mod.Schedule:
+    """A zero-residual schedule of `kind` over the tuned groups `names`
+    (`schedule.outputs_for`), its box the tuner's `BOUNDS`."""
+    outputs = schedule_mod.outputs_for(tuple(names))
+    if not outputs:
+        raise TuningError(f"no schedulable gains among {list(names)}")
+    lo, hi = zip(*(_box(o) for o in outputs), strict=True)
+    try:
+        return schedule_mod.make_schedule(kind, outputs, lo, hi, hidden=hidden)
+    except schedule_mod.ScheduleError as e:
+        raise TuningError(str(e)) from e
 
 
 def check_names(names: Sequence[str]) -> tuple[str, ...]:
@@ -79,9 +108,9 @@ def log_bounds(names: Sequence[str]) -> tuple[Theta, Theta]:
 
 
 def project(theta: Theta) -> Theta:
-    """theta clipped onto its log-space box (jittable)."""
-    lo, hi = log_bounds(tuple(theta))
-    return {n: jnp.clip(v, lo[n], hi[n]) for n, v in theta.items()}
+    """theta clipped onto its log-space box (jittable); a schedule's weights unchanged."""
+    lo, hi = log_bounds(tuple(n for n in theta if n != SCHEDULE))
+    return {n: v if n == SCHEDULE else jnp.clip(v, lo[n], hi[n]) for n, v in theta.items()}
 
 
 def from_params(params: ControllerParams, names: Sequence[str] = DEFAULT_NAMES) -> Theta:
@@ -99,12 +128,37 @@ def from_params(params: ControllerParams, names: Sequence[str] = DEFAULT_NAMES) 
 
 def to_params(theta: Theta, base: ControllerParams) -> ControllerParams:
     """The physical parameters: exp of theta clipped to BOUNDS, written into `base` (a
-    validated `make_params()`), so every theta gives a physical controller. Jittable."""
-    return base.replace(**{n: jnp.exp(v) for n, v in project(theta).items()})
+    validated `make_params()`), so every theta gives a physical controller. Jittable.
+    theta[SCHEDULE]: the weights of `base.schedule` (module doc)."""
+    theta = project(theta)
+    out = base.replace(**{n: jnp.exp(v) for n, v in theta.items() if n != SCHEDULE})
+    if SCHEDULE in theta:
+        if base.schedule is None:
+            raise TuningError("theta has schedule weights but base has no schedule")
+        out = out.replace(schedule=base.schedule.replace(weights=theta[SCHEDULE]))
+    return out
 
 
 def params_json(params: ControllerParams, names: Sequence[str]) -> dict[str, Any]:
-    return {n: np.asarray(getattr(params, n)).tolist() for n in names}
+    """The values of `names`, and the schedule (`schedule.to_json`) where params has one."""
+    out = {n: np.asarray(getattr(params, n)).tolist() for n in names}
+    if params.schedule is not None:
+        out[SCHEDULE] = schedule_mod.to_json(params.schedule)
+    return out
+
+
+def params_from_values(values: dict[str, Any]) -> ControllerParams:
+    """Table I with `values` ({name: value}, `params_json`'s form: a schedule included),
+    validated by `make_params`."""
+    values = dict(values)
+    sched = values.pop(SCHEDULE, None)
+    params = controller.make_params(**values)
+    if sched is not None:
+        try:
+            params = params.replace(schedule=schedule_mod.from_json(sched))
+        except (schedule_mod.ScheduleError, KeyError, TypeError) as e:
+            raise TuningError(f"cannot rebuild the schedule: {type(e).__name__}: {e}") from e
+    return params
 
 
 def _read_gains(path: str | pathlib.Path) -> tuple[dict[str, Any], tuple[str, ...] | None]:
@@ -150,7 +204,7 @@ def load_params(path: str | pathlib.Path, fill: Sequence[str] = ()) -> Controlle
             "(--table1-for NAME,... or load_params(path, fill=...))"
         )
     try:
-        return controller.make_params(**values)
+        return params_from_values(values)
     except controller.InvalidParameterError as e:
         raise controller.InvalidParameterError(f"{path}: {e}") from e
 

@@ -92,6 +92,70 @@ def _first_reachable(seed: int, n: int, start: experiment.StartPose):
     raise TuningError(f"only {len(scenes)} of {3 * n + 4} sampled surfaces are reachable")
 
 
+SCENE_PREP = ("python", "batched")  # `TunerConfig.scene_prep`
+BATCHED_RESAMPLE = 4  # redraws of an environment whose setup failed (`make_envs`)
+
+
+def scenes_batched(
+    seed: int, n: int, stratify: bool = True, contact: str | None = None
+) -> tuple[rollout.Scene, jax.Array, tuple[str, ...]]:
+    """As `scenes_from_seed`, prepared in one batched, jitted call of the batch evaluation's
+    environment code (`batch.environments.make_envs`: JAX's surface sampler, damped least
+    squares IK on the MJX kinematics, the start-contact check of `contact`, None: the loop's
+    default), at the paper's start pose (no jitter; a start whose pad would touch a step's
+    upper side is raised, as the batch evaluation does). Environment i is a pure function
+    of (seed, i), its kind KINDS[i % 11] with stratify; environments whose setup still fails
+    after BATCHED_RESAMPLE redraws are skipped (the next index takes their place). Other
+    surfaces than `scenes_from_seed`'s for the same seed (another random stream)."""
+    from vaufic_jax import sensing
+    from vaufic_jax.batch import environments
+    from vaufic_jax.batch.config import StartJitter
+
+    if n < 1:
+        raise TuningError(f"need at least one scene, got n={n}")
+    m = rollout.put_model(robot.load_model())
+    jitter = StartJitter(xy_m=0.0, clearance_m=0.0, tilt_deg=0.0)
+    contact = environments.DEFAULT_CONTACT if contact is None else contact
+    n_draw = n + max(4, n // 8)
+    make = jax.jit(
+        lambda idx: environments.make_envs(
+            m,
+            jnp.asarray(seed, jnp.int32),
+            idx,
+            stratify=stratify,
+            start_jitter=jitter,
+            resample_attempts=BATCHED_RESAMPLE,
+            contact=contact,
+        )
+    )
+    envs = make(jnp.arange(n_draw, dtype=jnp.int32))
+    ok = np.flatnonzero(np.asarray(envs.setup_code) == 0)
+    if len(ok) < n:
+        raise TuningError(f"only {len(ok)} of {n_draw} batched environments set up")
+    take = jnp.asarray(ok[:n])
+    pick = lambda a: a[take]  # noqa: E731
+    obs = sensing.observer_params()
+    scene = rollout.Scene(
+        surface=jax.tree.map(pick, envs.surface),
+        q0=pick(envs.q0),
+        observer=jax.tree.map(lambda a: jnp.broadcast_to(a, (n, *jnp.shape(a))), obs),
+    )
+    kinds = tuple(KINDS[int(k)] for k in np.asarray(envs.kind)[ok[:n]])
+    return scene, pick(envs.key), kinds
+
+
+def scenes_for(
+    prep: str, seed: int, n: int, stratify: bool = True
+) -> tuple[rollout.Scene, jax.Array, tuple[str, ...]]:
+    """`scenes_from_seed` (prep "python": one IK in Python per scene) or `scenes_batched`
+    ("batched")."""
+    if prep == "batched":
+        return scenes_batched(seed, n, stratify=stratify)
+    if prep != "python":
+        raise TuningError(f"scene_prep must be one of {SCENE_PREP}, got {prep!r}")
+    return scenes_from_seed(seed, n, stratify=stratify)
+
+
 STRATIFIED_ATTEMPTS = 8  # draws per scene of a stratified set before giving up
 STRATIFIED_STRIDE = 100_003  # fold offset of a redraw: past any scene index in use
 
