@@ -20,6 +20,8 @@ def alignment_metric(
 
     f_ext^ee . x~^ee mixes N m (force times position error) and N m rad (moment times
     orientation error), as the paper's 6-D product does. h <= 1; h < 0 once C > C_m.
+    On the paper's surface C is mostly the translational product (friction times the
+    tracking lag) and stays below C_m once aligned (docs/paper_readings.md, reading 12).
     """
     tactile = jnp.abs(jnp.dot(f_ext_ee, x_err_ee))
     C = jnp.abs(alpha * tactile + xi * theta_rad + gamma * l_s)

@@ -22,6 +22,9 @@ def rho_align_step(
     never crossed, rho+ >= 0 for rho >= 0), and a smooth clip applied to the state every step
     would bias it by up to temperature * ln 2 per step (rho_align could never fall to the
     re-alignment threshold nor rise to 1). `sm` is kept for a uniform signature.
+    With h <= 1 the rise from rho_align(0) = 0 is bounded by rho_min (e^t - 1): full no
+    earlier than ln(1 + 1 / rho_min) = 6.9 s at Table I's rho_min, not by the 5 s of the
+    paper's Fig. 3 (docs/paper_readings.md, reading 8).
     """
     hdt = h * dt
     small = jnp.abs(hdt) < 1e-4
