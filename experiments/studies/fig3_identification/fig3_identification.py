@@ -173,6 +173,12 @@ def combinations() -> list[Variant]:
         V("C_m=0.35+realign_rho=0.2", "combination", params={"C_m": 0.35, "realign_rho": 0.2}),
         V("rho_align_0=0.03+realign_rho=0.3", "combination",
           params={"rho_align_0": 0.03, "realign_rho": 0.3}),
+        # The policy's frame at the start matters only where the start does not re-align
+        # (rho_align_0 above the threshold): the start pose's frame, tilted or not.
+        V("rho_align_0=0.1+tilt=0", "policy_frame", params={"rho_align_0": 0.1},
+          start={"tilt_deg": 0.0}),
+        V("rho_align_0=0.1+tilt=0+clearance=0.01", "policy_frame", params={"rho_align_0": 0.1},
+          start={"tilt_deg": 0.0, "clearance_m": 0.01}),
         V("obs_bias_x3+obs_noise=0.5", "observer",
           observer={"noise_std_nm": 0.5, "bias_nm": (3.0 * _BIAS_PATTERN).tolist()}),
     ]  # fmt: skip
