@@ -12,8 +12,21 @@ checks the logic in float64 (`jax.enable_x64(True)`) instead: a tolerance measur
 is not a tolerance (docs/mjx_facts.md, fact 4).
 """
 
+import collections
 import functools
 import os
+
+# The suite compiles ~130 XLA programs of a second or more, most of its time on 2 cores.
+# LLVM's backend at -O0 compiles them ~40 % faster (the README's tuning example, cold cache,
+# beside other jobs: 216 s against 371 s). What the tests check does not depend on it: the
+# float32 tolerances come from rounding bounds that hold under any instruction selection,
+# FMA contraction or order (docs/mjx_facts.md, fact 4), and timing checks are ratios within
+# one process. The project's commands, benchmarks and result files compile at XLA's default
+# level. A level the caller set is kept; commands the tests start inherit it.
+if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
+    os.environ["XLA_FLAGS"] = (
+        os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
+    ).strip()
 
 import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
 
@@ -108,7 +121,20 @@ def pytest_addoption(parser):
 
 
 def pytest_collection_modifyitems(config, items):
-    if config.getoption("--runslow"):
+    """Files with the most slow tests first (--runslow), else the most tests first: under
+    pytest-xdist's --dist loadfile --no-loadscope-reorder (tests/run.sh) the longest files
+    start first and the workers finish together (xdist's own order, by test count, left the
+    few-test, whole-loop files for last). Without --runslow, slow tests are skipped."""
+    files = [item.nodeid.split("::", 1)[0] for item in items]
+    n_tests = collections.Counter(files)
+    n_slow = collections.Counter(
+        f for f, it in zip(files, items, strict=True) if "slow" in it.keywords
+    )
+    runslow = config.getoption("--runslow")
+    rank = {f: (-n_slow[f] if runslow else 0, -n_tests[f]) for f in n_tests}
+    order = sorted(range(len(items)), key=lambda i: rank[files[i]])  # stable within a file
+    items[:] = [items[i] for i in order]
+    if runslow:
         return
     skip = pytest.mark.skip(reason="slow: run with --runslow (CI does)")
     for item in items:

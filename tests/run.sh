@@ -2,7 +2,8 @@
 # The test command: sets up the machine if needed, then runs pytest (fast tests by default;
 # pass --runslow for the slow ones too, and any other pytest arguments) on every core:
 # pytest-xdist workers, one test file per worker at a time (a file's module fixtures compile
-# once). TEST_WORKERS=N sets the count (0: no workers, one process).
+# once), in conftest.py's order (the longest files first). TEST_WORKERS=N sets the count
+# (0: no workers, one process).
 set -euo pipefail
 root="$(cd "$(dirname "${BASH_SOURCE[0]}")/.." && pwd)"
 source "$root/.ci/setup.sh"
@@ -12,4 +13,4 @@ workers="${TEST_WORKERS:-auto}"
 if [ "$workers" = "0" ]; then
   exec .venv/bin/python -m pytest "$@"
 fi
-exec .venv/bin/python -m pytest -n "$workers" --dist loadfile "$@"
+exec .venv/bin/python -m pytest -n "$workers" --dist loadfile --no-loadscope-reorder "$@"
