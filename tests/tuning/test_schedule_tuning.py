@@ -50,6 +50,7 @@ def test_schedule_saved_and_loaded_with_the_gains(tmp_path):
     np.testing.assert_array_equal(np.asarray(back.schedule.weights), np.asarray(s.weights))
     assert tuning.params_from_values(tuning.params_json(back, ())).schedule.log_lo == s.log_lo
     assert "schedule" not in tuning.params_json(controller.make_params(), cfg.names)
+    assert controller.params_to_json(params)["schedule"]["kind"] == "mlp"  # run identities
     with pytest.raises(tuning.TuningError, match="cannot rebuild the schedule"):
         tuning.params_from_values({"schedule": {"kind": "linear"}})
 
@@ -75,3 +76,13 @@ def test_the_reference_loop_refuses_a_schedule():
     cfg = tuning.TunerConfig(schedule="linear")
     with pytest.raises(tuning.TuningError, match="no gain schedule"):
         tuning.heldout(cfg, {"tuned": cfg.base_params()}, vision="oracle", loop="reference")
+
+
+def test_optimize_gains_schedule_flags():
+    from vaufic_jax.commands import tune as mod
+
+    cfg, _ = mod.parse_config(["--out", "/tmp/x", "--schedule", "mlp", "--scene-prep", "batched"])
+    assert (cfg.schedule, cfg.schedule_hidden, cfg.scene_prep) == ("mlp", 16, "batched")
+    assert mod.parse_config(["--out", "/tmp/x"])[0].schedule is None  # the exact law's default
+    with pytest.raises(SystemExit):
+        mod.parse_config(["--out", "/tmp/x", "--schedule", "rbf"])

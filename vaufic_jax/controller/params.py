@@ -11,6 +11,7 @@ import numpy as np
 
 from vaufic_jax._dtypes import default_float
 from vaufic_jax._pytree import pytree_dataclass, static_field
+from vaufic_jax.controller import schedule
 from vaufic_jax.controller.switches import Smoothing
 from vaufic_jax.errors import Error
 
@@ -138,8 +139,12 @@ def require_params(params: Any, where: str) -> ControllerParams:
 
 
 def params_to_json(params: ControllerParams) -> dict[str, Any]:
-    """Every parameter's value as JSON numbers and lists (the gains a result was made with)."""
-    return {name: np.asarray(getattr(params, name)).tolist() for name in TABLE_I}
+    """Every parameter's value as JSON numbers and lists (the gains a result was made with),
+    and the gain schedule where there is one (`schedule.to_json`)."""
+    out = {name: np.asarray(getattr(params, name)).tolist() for name in TABLE_I}
+    if params.schedule is not None:
+        out["schedule"] = schedule.to_json(params.schedule)
+    return out
 
 
 def _validate(p: dict[str, np.ndarray]) -> None:
@@ -178,6 +183,10 @@ def _validate(p: dict[str, np.ndarray]) -> None:
         need(lo <= s0 <= hi, f"initial tank energy {s0} J ({x0}) must lie in [{lo}, {hi}] J")
 
 
+# Readings of the tanks' damping credit (ControllerOptions.damping_credit).
+DAMPING_CREDITS = ("impedance_first", "both")
+
+
 @pytree_dataclass
 class ControllerOptions:
     """Static switches of the controller (ablations and the exact/smooth law).
@@ -197,6 +206,12 @@ class ControllerOptions:
       The feed-forward part D xdot_d rides the impedance tank's variable port, so the tank
       pays its power and the passivity bound is the paper's.
     smoothing: exact or smooth switches (see switches.Smoothing).
+    damping_credit: how the damping's dissipation xdot^T D xdot is credited to the tanks
+      (paper reading 7, `controller.tanks`): "impedance_first" (default) credits it to the
+      impedance tank as far as beta_i admits and the rest, (1 - beta_i) xdot^T D xdot, to
+      the force tank, so it is stored once; "both" is the paper's literal text, the whole
+      dissipation to each tank (through beta_i and lambda beta_f), stored twice
+      (`passivity.combined_excess_j` measures what that lets past the tanks).
     """
 
     use_tanks: bool = static_field(default=True)
@@ -206,6 +221,7 @@ class ControllerOptions:
     force_shaping: bool = static_field(default=True)
     damp_velocity_error: bool = static_field(default=False)
     smoothing: Smoothing = static_field(default=Smoothing())
+    damping_credit: str = static_field(default="impedance_first")
 
     def __post_init__(self) -> None:
         """Checked when built: every switch a bool, `smoothing` a `Smoothing`."""
@@ -218,4 +234,9 @@ class ControllerOptions:
         if not isinstance(self.smoothing, Smoothing):
             raise InvalidParameterError(
                 f"ControllerOptions.smoothing must be a Smoothing, got {self.smoothing!r}"
+            )
+        if self.damping_credit not in DAMPING_CREDITS:
+            raise InvalidParameterError(
+                f"ControllerOptions.damping_credit must be one of {DAMPING_CREDITS}, "
+                f"got {self.damping_credit!r}"
             )
