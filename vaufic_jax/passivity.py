@@ -20,6 +20,12 @@ at S_min. The ledger sums, every 1 kHz step (not at the record rate), in joules:
   tank allowed. With the tanks it is 0 by construction (the per-step budget of
   `controller.tanks`); without them (`ControllerOptions(use_tanks=False)`) the tanks only
   keep the books and this is the deficit: "passive" becomes a number, not a claim.
+
+`excess` is per tank: it cannot see energy that both tanks were credited with. With the
+paper's literal damping credit (`ControllerOptions(damping_credit="both")`) each tank's books
+close and neither goes below S_min, yet the tanks together store the dissipation twice;
+`combined_excess_j` checks the two tanks as one system: what the ports put into the robot
+beyond the tanks' initial energy above their lower limits plus the damping's dissipation.
 """
 
 from __future__ import annotations
@@ -142,3 +148,22 @@ def ledger_row(ledger: PassivityLedger, final_j, initial_j, limits_j) -> dict[st
         out[p + "excess_j"] = jnp.maximum(lo - a.min_j, 0.0)
     out["passivity_excess_j"] = out["tank_impedance_excess_j"] + out["tank_force_excess_j"]
     return {k: out[k] for k in LEDGER_NAMES}
+
+
+def combined_excess_j(ledger: PassivityLedger, initial_j, limits_j) -> jnp.ndarray:
+    """() max(0, W_ports - sum_tanks (S_0 - S_min) - E_damp) [J] at the end of the run.
+
+    W_ports = var_spring_net_j + force_loop_net_j (the ports' net work on the robot) and
+    E_damp = damping_j. The tanks' passivity argument (Sec. II-C) bounds W_ports by the
+    energy the tanks start with above their lower limits plus what the damping dissipates, as
+    long as each joule dissipated is credited once: 0 (up to float rounding, `EXCESS_TOL_J`)
+    with the default credit and the exact law, possibly > 0 with `damping_credit="both"`.
+    (The smooth law's lambda is between 0 and 1 near P_f = 0, and its share of a positive
+    P_f is paid only through beta_f: near the force tank's upper limit a little passes
+    unpaid.) Only the run's end is checked (the ledger keeps sums, not their history): a run
+    that exceeds the bound for a while and then gives the energy back reads 0 here.
+    initial_j: (S_ti_0, S_tf_0); limits_j: (S_ti_min, S_ti_max, S_tf_min, S_tf_max).
+    """
+    w_ports = ledger.var_spring_net_j + ledger.force_loop_net_j
+    avail = (initial_j[0] - limits_j[0]) + (initial_j[1] - limits_j[2]) + ledger.damping_j
+    return jnp.maximum(w_ports - avail, 0.0)

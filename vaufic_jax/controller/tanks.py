@@ -23,7 +23,12 @@ the tank would have allowed (the passivity ledger's excess, `rollout.PassivityLe
 Damping credit: the paper credits xdot^T D xdot to both tanks. Energy dissipated once
 cannot be stored twice without breaking the combined passivity argument, so the damping
 power goes to the impedance tank as far as beta_i admits and the remainder
-(1 - beta_i) xdot^T D xdot to the force tank (through its lambda beta_f gate).
+(1 - beta_i) xdot^T D xdot to the force tank (through its lambda beta_f gate). That is
+our reading (docs/paper_readings.md, reading 7) and the default; the paper's literal one,
+the whole xdot^T D xdot to each tank, is `ControllerOptions(damping_credit="both")`
+(`force_damping_credit_w`): each tank's books still close, but the two tanks together can
+store, and their ports inject, up to twice what the damping dissipated
+(`passivity.combined_excess_j`).
 """
 
 import jax.numpy as jnp
@@ -47,6 +52,20 @@ class TankStep:
     credit_w: jnp.ndarray  # () dissipated power credited to the tank [W]
     paid_w: jnp.ndarray  # () power the tank pays for its port (< 0: the port charges it) [W]
     discarded_w: jnp.ndarray  # () power the upper limit discards [W]
+
+
+def force_damping_credit_w(P_damp_w, beta_i, reading: str = "impedance_first"):
+    """The damping power offered to the force tank [W] (before its lambda beta_f gate).
+
+    reading (static, `ControllerOptions.damping_credit`): "impedance_first" gives the force
+    tank what the impedance tank's gate beta_i did not take, (1 - beta_i) xdot^T D xdot, so
+    the dissipation is stored once; "both" (the paper's text, "xdot^T D xdot to both tanks")
+    gives it the whole xdot^T D xdot again."""
+    if reading == "both":
+        return P_damp_w
+    if reading == "impedance_first":
+        return (1.0 - beta_i) * P_damp_w
+    raise ValueError(f"damping credit reading must be 'impedance_first' or 'both', got {reading!r}")
 
 
 @array_args

@@ -214,8 +214,9 @@ def step(
         params.S_ti_min_j, params.S_ti_max_j, params.valve_band_j, dt, sm,
         guarded=options.use_tanks,
     )  # fmt: skip
+    P_damp_f = tanks.force_damping_credit_w(P_damp, ti.beta, options.damping_credit)
     tf, lam, gain_f = tanks.force_tank(
-        state.S_tf_j, jnp.dot(v_ee, f_force_req), (1.0 - ti.beta) * P_damp,
+        state.S_tf_j, jnp.dot(v_ee, f_force_req), P_damp_f,
         params.S_tf_min_j, params.S_tf_max_j, params.valve_band_j, dt, sm,
         guarded=options.use_tanks,
     )  # fmt: skip
