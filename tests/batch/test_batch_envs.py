@@ -102,12 +102,18 @@ def test_batched_sampler_draws_the_numpy_samplers_distributions(sampled):
 
 
 def test_sampled_surface_depends_on_its_key_alone(sampled):
-    """A sub-batch in another order draws exactly the same surfaces for the same keys."""
+    """A sub-batch in another order draws the same surfaces for the same keys: the same
+    kinds, draws and attempts, and the same values up to float32 rounding (the batch of 6
+    and that of 256 are two XLA programs, vectorised differently: seen 1 ulp apart)."""
     keys = E.stream_keys(jnp.uint32(SEED), jnp.arange(N_DIST), E.STREAM_SURFACE)
     pick = np.asarray([17, 3, 250, 41, 0, 99])
     sub = jax.device_get(jax.jit(sampler.sample_surfaces_batched)(keys[pick]))
     for a, b in zip(jax.tree.leaves(sub), jax.tree.leaves(sampled), strict=True):
-        np.testing.assert_array_equal(a, np.asarray(b)[pick])
+        b = np.asarray(b)[pick]
+        if np.issubdtype(b.dtype, np.floating):  # a few roundings of O(1) values
+            np.testing.assert_allclose(a, b, rtol=8 * np.finfo(b.dtype).eps, atol=0)
+        else:
+            np.testing.assert_array_equal(a, b)
 
 
 def test_sampler_rejects_like_the_limits():

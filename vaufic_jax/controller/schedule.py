@@ -64,6 +64,7 @@ import jax.numpy as jnp
 import numpy as np
 
 from vaufic_jax._pytree import pytree_dataclass, static_field
+from vaufic_jax.errors import Error
 
 KINDS = ("linear", "mlp")
 N_FEATURES = 10
@@ -99,7 +100,7 @@ _T0_MAX = 0.999  # |tanh(u0)| cap where a fixed gain sits on its box edge
 _INIT_SEED = 0
 
 
-class ScheduleError(ValueError):
+class ScheduleError(Error, ValueError):
     """A schedule built with unknown outputs, kind or sizes."""
 
 
