@@ -11,8 +11,10 @@ from vaufic_jax import _xla_flags
 _xla_flags.virtual_cpu_devices(sys.argv)  # --devices K: K virtual CPU devices, before jax loads
 
 # isort: split
-from vaufic_jax import cli
-from vaufic_jax.commands.batch import main
+from vaufic_jax import cli, distributed
 
 if __name__ == "__main__":
-    cli.run(main)
+    cli.run(lambda: distributed.join_from_argv(sys.argv[1:]))  # before any JAX computation
+    from vaufic_jax.commands.batch import main
+
+    distributed.run_command(main)

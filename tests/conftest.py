@@ -28,7 +28,12 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
         os.environ.get("XLA_FLAGS", "") + " --xla_backend_optimization_level=0"
     ).strip()
 
-import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
+# One XLA CPU device per test process (vaufic_jax gives one per core by default): the suite
+# runs one pytest-xdist worker per core already, and its compiled programs and their cached
+# compiles are the one-device ones. Tests of several devices pass --devices K or set it.
+os.environ.setdefault("VAUFIC_CPU_DEVICES", "1")
+
+import vaufic_jax  # noqa: F401, E402  (first: sets XLA flags before jax is imported)
 
 # isort: split
 

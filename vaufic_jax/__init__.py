@@ -17,6 +17,10 @@ The same as installed commands: `vaufic-paper`, `vaufic-batch`, `vaufic-tune`.
 Importing this package, before anything else:
 - puts ``--xla_cpu_use_fusion_emitters=false`` into ``XLA_FLAGS`` (`vaufic_jax._xla_flags`;
   why: docs/mjx_facts.md), which only works if jax has not been imported yet;
+- gives XLA's CPU backend one device per usable core (``VAUFIC_CPU_DEVICES=K`` for K; the
+  user's own ``--xla_force_host_platform_device_count`` wins), so that batched work on a
+  CPU-only machine uses every core (`vaufic_jax._xla_flags.apply_cpu_device_count`;
+  docs/performance.md);
 - keeps mujoco-mjx's "Failed to import warp" lines off the console when the optional Warp
   backend is simply not installed (`vaufic_jax._quiet_imports`).
 It imports neither jax nor mujoco (the names above load them when first used) and changes
@@ -28,9 +32,11 @@ float64 where the user enabled ``jax_enable_x64`` (`vaufic_jax._dtypes`).
 
 import importlib
 
+from vaufic_jax._xla_flags import apply_cpu_device_count as _apply_cpu_device_count
 from vaufic_jax._xla_flags import apply_cpu_flag as _apply_cpu_flag
 
 XLA_CPU_FLAG_APPLIED = _apply_cpu_flag()
+CPU_DEVICE_COUNT = _apply_cpu_device_count()
 
 from vaufic_jax import _quiet_imports  # noqa: E402
 

@@ -347,9 +347,21 @@ class IkResult:
     start: jax.Array
 
 
+def make_data(m: mjx.Model) -> mjx.Data:
+    """`mjx.make_data` on this process's first device. MJX's default device is
+    `jax.devices()[0]`, which in a multi-process run (`vaufic_jax.distributed`) is process 0's:
+    arrays there cannot enter another process's programs."""
+    return mjx.make_data(m, device=jax.local_devices()[0])
+
+
+def put_model(model: mujoco.MjModel) -> mjx.Model:
+    """`mjx.put_model` on this process's first device (see `make_data`)."""
+    return mjx.put_model(model, device=jax.local_devices()[0])
+
+
 def _ee_residual(m: mjx.Model, ids: RobotIds, q: jax.Array, p_d: jax.Array, R_d: jax.Array):
     """(data after kinematics and com_pos at q, 6-D error [p_d - p; rotvec(R_d R^T)])."""
-    d = mjx.make_data(m)
+    d = make_data(m)
     d = d.replace(qpos=d.qpos.at[:N_JOINTS].set(q))
     d = mjx.com_pos(m, mjx.kinematics(m, d))
     p = d.site_xpos[ids.ee_site]

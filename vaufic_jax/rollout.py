@@ -230,7 +230,7 @@ CONTACT_FORCE_N = 0.5
 
 def put_model(model) -> mjx.Model:
     """The MJX model of a C model (see robot.load_model)."""
-    return mjx.put_model(model)
+    return robot.put_model(model)
 
 
 def prepare_model(model: mjx.Model, scene: Scene, config: LoopConfig) -> mjx.Model:
@@ -249,7 +249,7 @@ def _sense_kinematics(m, d):
 
 
 def init_carry(params, scene: Scene, policy, key, m: mjx.Model, config: LoopConfig) -> _Carry:
-    d = mjx.make_data(m)
+    d = robot.make_data(m)
     d = d.replace(qpos=d.qpos.at[: robot.N_JOINTS].set(scene.q0))
     d = contact_model(config.contact).fwd_position(m, d, scene.surface)
     ids = robot.robot_ids(m)

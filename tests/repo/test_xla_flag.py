@@ -12,7 +12,7 @@ import pytest
 from mujoco import mjx
 
 from vaufic_jax import robot
-from vaufic_jax._xla_flags import CPU_FLAG
+from vaufic_jax._xla_flags import COUNT_FLAG, CPU_FLAG, DEVICES_ENV, usable_cores
 
 PER_ENV_RATIO_BOUND = 2.0  # batch-8 per-env cost <= 2x one env (measured ~0.2-0.5; bug: ~300x)
 
@@ -50,7 +50,39 @@ def test_import_after_jax_warns():
 def test_user_choice_respected():
     env = {**os.environ, "XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
     out = _run("import os, vaufic_jax; print(os.environ['XLA_FLAGS'])", env)
-    assert out.stdout.strip() == "--xla_cpu_use_fusion_emitters=true"
+    flags = out.stdout.split()
+    assert "--xla_cpu_use_fusion_emitters=true" in flags and CPU_FLAG not in flags
+
+
+def _count(code: str, **env) -> list[str]:
+    base = {k: v for k, v in os.environ.items() if k not in ("XLA_FLAGS", DEVICES_ENV)}
+    out = _run(code, {**base, **env})
+    assert out.returncode == 0, out.stderr
+    return out.stdout.split()
+
+
+def test_one_cpu_device_per_core_by_default():
+    """No setting: one XLA CPU device per usable core, and jax lists them."""
+    code = "import vaufic_jax, jax; print(vaufic_jax.CPU_DEVICE_COUNT, len(jax.devices('cpu')))"
+    cores = str(usable_cores())
+    assert _count(code) == [cores, cores]
+
+
+def test_device_count_env_flag_and_user_choice():
+    """VAUFIC_CPU_DEVICES sets the count; --devices K (a command line) replaces the package's
+    default, also in a child that inherited it; a count in the user's XLA_FLAGS is kept."""
+    show = "import os, vaufic_jax; print(vaufic_jax.CPU_DEVICE_COUNT, os.environ['XLA_FLAGS'])"
+    assert _count(show, VAUFIC_CPU_DEVICES="3")[-1] == f"{COUNT_FLAG}=3"
+    replace = (
+        "import os, vaufic_jax; from vaufic_jax import _xla_flags\n"
+        "_xla_flags.virtual_cpu_devices(['--devices', '2']); print(os.environ['XLA_FLAGS'])"
+    )
+    flags = _count(replace, VAUFIC_CPU_DEVICES="3")
+    assert f"{COUNT_FLAG}=2" in flags and f"{COUNT_FLAG}=3" not in flags
+    user = _count(show, XLA_FLAGS=f"{COUNT_FLAG}=5", VAUFIC_CPU_DEVICES="3")
+    assert user[0] == "None" and f"{COUNT_FLAG}=5" in user and f"{COUNT_FLAG}=3" not in user
+    kept = _count(replace, XLA_FLAGS=f"{COUNT_FLAG}=5")
+    assert f"{COUNT_FLAG}=5" in kept and f"{COUNT_FLAG}=2" not in kept
 
 
 @pytest.mark.slow

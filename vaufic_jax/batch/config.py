@@ -124,8 +124,9 @@ class BatchConfig:
       overlap: while one runs, the next is queued and the previous one's rows are built.
       None (default): as few chunks as AUTO_CHUNK_PER_DEVICE allows, evened out so that
       padding is at most one environment per device and chunk.
-    devices: None (all of `jax.devices()`), an int k (the first k) or a sequence of devices;
-      each chunk is sharded over them along its batch axis.
+    devices: None (all of `jax.devices()`: on a CPU-only machine one per core), an int k
+      (the first k) or a sequence of devices; each chunk is sharded over them along its
+      batch axis. With several processes, this process's devices (`jax.local_devices()`).
     kinds: surface kinds drawn, uniformly (default: all `scenes.KINDS`).
     stratify: sampling by kind: environment i is of kind kinds[i % len(kinds)], so n =
       m len(kinds) holds m of each (its surface still drawn from (seed, i) alone); False
@@ -249,8 +250,9 @@ class BatchConfig:
             raise BatchConfigError(str(e)) from e
 
     def resolved_devices(self) -> tuple[jax.Device, ...]:
-        """None: all of `jax.devices()`; an int k: its first k; or the given devices."""
-        avail = jax.devices()
+        """None: all of `jax.devices()`; an int k: its first k; or the given devices. One of
+        several processes (`vaufic_jax.distributed`): of `jax.local_devices()`."""
+        avail = jax.devices() if jax.process_count() == 1 else jax.local_devices()
         d = self.devices
         if d is None:
             return tuple(avail)

@@ -165,7 +165,7 @@ def _start_contact_mujoco(m: mjx.Model, surface: Surface, q: jax.Array, _params)
     analytic surface, m: the tangent-plane estimate)."""
     ids = robot.robot_ids(m)
     m_s = m.replace(hfield_data=surfaces.hfield_data(surface).astype(m.hfield_data.dtype))
-    d = mjx.make_data(m_s)
+    d = robot.make_data(m_s)
     d = mjx.kinematics(m_s, d.replace(qpos=d.qpos.at[: robot.N_JOINTS].set(q)))
     touching = jnp.any(mjx.collision(m_s, d)._impl.contact.dist < 0)
     c = d.geom_xpos[jnp.asarray(ids.pad_geoms)]  # (n_pads, 3) sphere centres, base frame
@@ -182,7 +182,7 @@ def _start_contact_mujoco_analytic(m: mjx.Model, surface: Surface, q: jax.Array,
     """(a pad sphere reaches the analytic surface at q, the smallest sphere-surface distance,
     m: as contact.mujoco_analytic collides them)."""
     ids = robot.robot_ids(m)
-    d = mjx.make_data(m)
+    d = robot.make_data(m)
     d = mjx.kinematics(m, d.replace(qpos=d.qpos.at[: robot.N_JOINTS].set(q)))
 
     def distance(c):
@@ -197,7 +197,7 @@ def _start_contact_smooth(m: mjx.Model, surface: Surface, q: jax.Array, params):
     """(a point of the smooth model's pad face is at or below the surface at q, the smallest
     clearance of its points, m: minus the model's penetration)."""
     ids = robot.robot_ids(m)
-    d = mjx.make_data(m)
+    d = robot.make_data(m)
     d = mjx.kinematics(m, d.replace(qpos=d.qpos.at[: robot.N_JOINTS].set(q)))
     p = d.site_xpos[ids.ee_site]
     R = d.site_xmat[ids.ee_site].reshape(3, 3)

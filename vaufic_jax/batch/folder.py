@@ -12,11 +12,17 @@ original chunks (same size, same indices, same padding), so they run the same co
 program and their rows are bit-identical to an uninterrupted run's (`running` module doc).
 When every chunk is in, rows.csv, summary.json, summary.md and dist_*.png are written
 (each atomically), the run is marked complete, and the chunk files go.
+
+Several processes (`vaufic_jax.distributed`): process 0 owns the folder (lock, manifest,
+chunk files, results) and sends the others the plan (the chunks left to run, or why there
+is nothing to run); every process then runs those chunks together (`running`), and the
+others return the rows without writing anything.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import os
 import pathlib
 import shutil
@@ -27,7 +33,7 @@ import jaxlib
 import mujoco
 import numpy as np
 
-from vaufic_jax import budget, outputs
+from vaufic_jax import budget, distributed, outputs
 
 from . import reporting, running
 from .config import BatchConfig
@@ -131,13 +137,64 @@ def evaluate_to(
     chunks = plan_chunks(config, idx)
     device = config.resolved_devices()[0]
     budget.check(estimate(config, len(idx)), device=device, max_hours=max_hours)
+    if distributed.process_count() > 1:
+        if distributed.process_index() != 0:
+            return _follow(config, idx, chunks, cache=cache)
+        send = _PlanSender()
+        try:
+            return _write(out_dir, config, idx, indices, chunks, force, cache, progress,
+                          on_start, send_plan=send)  # fmt: skip
+        except BaseException as e:
+            if not send.sent:  # the others wait for the plan: tell them why there is none
+                send(error=f"{type(e).__name__}: {e}")
+            raise
+    return _write(out_dir, config, idx, indices, chunks, force, cache, progress, on_start)
+
+
+class _PlanSender:
+    """Process 0's side of a multi-process run's plan, sent once: the chunks to run, the
+    finished run's summary, or the error that stopped it before anything ran."""
+
+    def __init__(self) -> None:
+        self.sent = False
+
+    def __call__(self, **plan: Any) -> None:
+        self.sent = True
+        distributed.exchange(outputs.dumps(plan, indent=0).encode(), what="the run's plan")
+
+
+def _follow(config: BatchConfig, idx, chunks, *, cache) -> FolderResult:
+    """A process other than 0: run the chunks of process 0's plan, write nothing."""
+    plan = json.loads(distributed.exchange(b"", what="the run's plan")[0])
+    if plan.get("error"):
+        raise distributed.DistributedError(f"process 0 stopped the run: {plan['error']}")
+    if plan.get("done"):
+        return FolderResult(None, plan["summary"], "done")
+    todo = plan["todo"]
+    state = "resumed" if len(todo) < len(chunks) else "new"
+    if not todo:
+        return FolderResult(None, {}, state)
+    rows, summary = running.evaluate(
+        config, indices=np.concatenate([chunks[k] for k in todo]), cache=cache, progress=False
+    )
+    return FolderResult(rows, summary, state)  # the rows this run computed (all processes')
+
+
+def _write(
+    out_dir, config, idx, indices, chunks, force, cache, progress, on_start, send_plan=None
+) -> FolderResult:
+    """`evaluate_to` in this process (or as process 0 of several: send_plan)."""
     with outputs.OutDir(out_dir, run=run_identity(config, indices), force=force) as out:
         if out.state == "done":
             shutil.rmtree(out.path / CHUNKS, ignore_errors=True)  # a kill before they went
             summary = outputs.read_json(out.path / "summary.json", "summary")
+            if send_plan is not None:
+                send_plan(done=True, summary=summary)
             return FolderResult(None, summary, "done")
         done = _load_chunks(out, chunks) if out.state == "resume" else {}
         todo = [k for k in range(len(chunks)) if k not in done]
+        if send_plan is not None:
+            send_plan(todo=todo)
         est = estimate(config, sum(len(chunks[k]) for k in todo)) if todo else None
         n_done = sum(len(r) for r in done.values())
         out.progress(n_expected=len(idx), n_written=n_done, n_chunks=len(chunks))

@@ -10,7 +10,17 @@ inside `run`, and what comes back per chunk is its rows' few hundred bytes per e
 Chunks: the indices are cut into chunks of `chunk_size` (the last one padded with copies of
 its last index, so there is one compile; padding rows are dropped). Each chunk's leading axis
 is sharded over a 1-D `jax.sharding.Mesh` of the devices (`NamedSharding(P("batch"))`), so
-the same code runs on one device, on virtual CPU devices and on several GPUs.
+the same code runs on one device, on virtual CPU devices (one per core by default:
+`vaufic_jax._xla_flags`) and on several GPUs.
+
+Several processes (`vaufic_jax.distributed`): every process cuts the same chunks and runs
+every N-th one (process p: chunks p, p + N, ...) on its own devices (`config.resolved_devices`
+is then the process's local devices); after each round of N chunks the rows are exchanged
+through the runtime's key-value store (host memory, no device collective), so every process
+returns every row, in chunk order. A chunk's program is the one a single process with those
+devices runs, so the rows are the same bit for bit as one process's with as many devices per
+process. No process waits on another's devices: hosts of different speeds only wait for
+each other's rows at the end of each round.
 
 Overlap: one dispatch thread calls prepare and run for chunk after chunk (on GPU a call
 blocks while it runs, the MJX solver's while loops wait on the device; on CPU it returns at
@@ -31,6 +41,7 @@ from __future__ import annotations
 import collections
 import concurrent.futures
 import dataclasses
+import json
 import time
 from collections.abc import Callable, Hashable
 from typing import Any
@@ -42,7 +53,7 @@ from jax.sharding import Mesh, NamedSharding
 from jax.sharding import PartitionSpec as P
 from mujoco import mjx
 
-from vaufic_jax import robot, rollout, sensing
+from vaufic_jax import distributed, outputs, robot, rollout, sensing
 from vaufic_jax.policy import paper_policy
 
 from . import checks, environments, reporting
@@ -194,8 +205,11 @@ def _pipeline(
     total: int,
     progress: bool,
     on_rows: Callable[[list[dict[str, Any]]], None] | None,
+    rounds: int | None = None,
 ) -> tuple[list[dict[str, Any]], dict[str, Any]]:
-    """Dispatch chunks on one thread, wait for them on another, build rows here (module doc)."""
+    """Dispatch chunks on one thread, wait for them on another, build rows here (module doc).
+    rounds (several processes): the run's chunk rounds; chunks are then this process's, one
+    per round from the first, and each round's rows are exchanged with the other processes."""
     from tqdm import tqdm
 
     cfg = programs.config
@@ -237,10 +251,21 @@ def _pipeline(
                 t0 = time.perf_counter()
                 new = reporting.crashed_rows(ch.indices, cfg, f"{type(e).__name__}: {e}")
             timing["host_rows_s"] += time.perf_counter() - t0
-            rows.extend(new)
-            if on_rows is not None:
-                on_rows(new)
-            bar.update(len(new))
+            deliver(new)
+
+        def deliver(new: list[dict[str, Any]]) -> None:
+            parts = [new]
+            if rounds is not None:  # every process's chunk of this round, in chunk order
+                got = distributed.exchange(outputs.dumps(new, indent=0).encode(),
+                                           what="rows of its chunk")  # fmt: skip
+                parts = [json.loads(p) for p in got]
+            for part in parts:
+                if not part:
+                    continue
+                rows.extend(part)
+                if on_rows is not None:
+                    on_rows(part)
+                bar.update(len(part))
 
         for ch in chunks:
             timing["n_padded"] += programs.size - len(ch.indices)
@@ -250,6 +275,8 @@ def _pipeline(
                 collect()
         while inflight:
             collect()
+        for _ in range(len(chunks), rounds or 0):  # rounds where this process has no chunk
+            deliver([])
     bar.close()
     run_s = time.perf_counter() - t_loop
 
@@ -265,6 +292,9 @@ def _pipeline(
         prev_ready = ch.t_ready
     n_run = sum(not r["setup_failed"] and not r["chunk_crashed"] for r in rows)
     computed = len(chunks) * programs.size * n_steps  # padding and setup failures included
+    if rounds is not None:
+        timing.update(processes=distributed.process_count(),
+                      process_index=distributed.process_index())  # fmt: skip
     rows.sort(key=lambda r: r["index"])
     timing.update(
         run_s=run_s,
@@ -281,13 +311,22 @@ def _pipeline(
         env_steps=n_run * n_steps,
         computed_env_steps=computed,
         # End to end: useful env-steps over the wall time of the loop (compile excluded, all
-        # host work, preparation and metrics included).
+        # host work, preparation and metrics included; every process's rows).
         env_steps_per_s=n_run * n_steps / run_s if n_run and run_s > 0 else None,
         device_env_steps_per_s=computed / busy if busy > 0 else None,
     )
     if timing["env_steps_per_s"] and timing["device_env_steps_per_s"]:
         timing["end_to_end_fraction"] = timing["env_steps_per_s"] / timing["device_env_steps_per_s"]
     return rows, timing
+
+
+def _mine(chunks: list[_Chunk]) -> tuple[list[_Chunk], int | None]:
+    """(this process's chunks: every N-th from its rank, the number of rounds) when this is
+    one of N > 1 processes (module doc); (chunks, None) for one process."""
+    n = distributed.process_count()
+    if n == 1:
+        return chunks, None
+    return chunks[distributed.process_index() :: n], -(-len(chunks) // n)
 
 
 def check_indices(indices, n: int | None) -> np.ndarray:
@@ -323,6 +362,7 @@ def evaluate(
         _Chunk(k, idx[i : i + size], _pad(idx[i : i + size], size))
         for k, i in enumerate(range(0, len(idx), size))
     ]
+    chunks, rounds = _mine(chunks)
 
     def dispatch(ch: _Chunk):
         t0 = time.perf_counter()
@@ -333,8 +373,9 @@ def evaluate(
         return envs, out
 
     rows, timing = _pipeline(
-        programs, chunks, dispatch, total=len(idx), progress=progress, on_rows=on_rows
-    )
+        programs, chunks, dispatch, total=len(idx), progress=progress, on_rows=on_rows,
+        rounds=rounds,
+    )  # fmt: skip
     timing.update(programs.compile_s, compile_wall_s=programs.compile_wall_s)
     timing["wall_s"] = time.perf_counter() - t0
     settings = config.to_json()
@@ -367,6 +408,7 @@ def evaluate_envs(
     for k, i in enumerate(range(0, len(idx), size)):
         part = jax.tree.map(lambda a, i=i: _pad(np.asarray(a)[i : i + size], size), host)
         chunks.append(_Chunk(k, idx[i : i + size], part))
+    chunks, rounds = _mine(chunks)
 
     def dispatch(ch: _Chunk):
         e = jax.device_put(ch.inputs, programs.batch_sh)
@@ -376,8 +418,9 @@ def evaluate_envs(
         return e, out
 
     rows, timing = _pipeline(
-        programs, chunks, dispatch, total=len(idx), progress=progress, on_rows=on_rows
-    )
+        programs, chunks, dispatch, total=len(idx), progress=progress, on_rows=on_rows,
+        rounds=rounds,
+    )  # fmt: skip
     timing.update(programs.compile_s, compile_wall_s=programs.compile_wall_s)
     timing["wall_s"] = time.perf_counter() - t0
     return rows, reporting.summarize(rows, settings=config.to_json(), timing=timing)

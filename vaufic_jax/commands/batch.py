@@ -12,9 +12,19 @@ run writes. DIR is locked while a run writes it; a DIR holding another run is re
 (--force replaces it), one holding this run finished is left as it is.
 
 Before compiling it prints the run's cost (env-steps, padding, the trajectories' memory, a
-lower bound on the time) and refuses a run that cannot fit the memory or --max-hours. --devices K shards each chunk over K devices; on a
-CPU-only machine it makes K virtual CPU devices (XLA_FLAGS, set before jax is imported:
-`_xla_flags.virtual_cpu_devices`).
+lower bound on the time) and refuses a run that cannot fit the memory or --max-hours.
+Each chunk is sharded over every device: on a CPU-only machine one XLA CPU device per core
+(`vaufic_jax._xla_flags`). --devices K shards over the first K instead; on a CPU-only
+machine it makes K virtual CPU devices (XLA_FLAGS, set before jax is imported:
+`_xla_flags.virtual_cpu_devices`); --devices 1 is one core.
+
+Several processes, one run (`vaufic_jax.distributed`, docs/distributed.md): on one machine
+
+    python -m vaufic_jax.distributed --processes 2 -- vaufic-batch --n 256 --out DIR
+
+and on N hosts the same command on each, with --coordinator HOST0:PORT --num-processes N
+--process-id I. The processes share the chunks out (each runs its chunks on its own
+devices; --devices K is then each process's); process 0 writes DIR.
 --params FILE evaluates tuned gains (the summary.json of tuning/optimize_gains.py, or a
 checkpoint's params.json) instead of Table I. --indices re-runs chosen rows of an n-environment
 run (environment i depends on (seed, i) alone, so row i is the same row as in the full run,
@@ -30,11 +40,12 @@ environments per CPU device or 16,384 per GPU (the device's rate grows with the 
 import argparse
 import contextlib
 import pathlib
+import sys
 
 import jax
 import numpy as np
 
-from vaufic_jax import batch, budget, cli, flags, tuning
+from vaufic_jax import batch, budget, cli, distributed, flags, tuning
 from vaufic_jax.contact import CONTACT_MODELS
 from vaufic_jax.errors import Error
 from vaufic_jax.vision.modes import IN_LOOP_MODES
@@ -94,13 +105,32 @@ def parser() -> argparse.ArgumentParser:
                     help="refuse a run that cannot finish within this time at the fastest "
                     "measured rate")  # fmt: skip
     ap.add_argument("--no-progress", action="store_true")
+    multi = ap.add_argument_group(
+        "several processes, one run (jax.distributed; default: the launcher's VAUFIC_* "
+        "variables, else one process)"
+    )
+    multi.add_argument("--coordinator", help="HOST:PORT of process 0's coordination service")
+    multi.add_argument("--num-processes", type=int, help="how many processes take part")
+    multi.add_argument("--process-id", type=int, help="this process's rank, 0 .. N-1")
     cli.add_output_flags(ap)
     return ap
+
+
+def join(argv: list[str] | None = None) -> bool:
+    """Join the multi-process run the flags or the launcher's variables name (the entry
+    points do it before this module loads, `distributed.join_from_argv`); True when this
+    process is one of several."""
+    import jax
+
+    if jax.distributed.is_initialized():
+        return jax.process_count() > 1
+    return distributed.join_from_argv(sys.argv[1:] if argv is None else argv)
 
 
 def main() -> None:
     ap = parser()
     args = ap.parse_args()
+    multi = join()
     if args.workers:
         ap.error(
             "--workers is gone: environments are now prepared on the device in batched JAX "
@@ -147,6 +177,11 @@ def main() -> None:
             progress=not args.no_progress, on_start=on_start,
         )  # fmt: skip
     summary = res.summary
+    if multi and distributed.process_index() != 0:
+        print(
+            f"process {distributed.process_index()}: done ({res.state}); process 0 writes {args.out}"
+        )
+        return
     if res.state == "done":
         c = summary["counts"]
         print(
