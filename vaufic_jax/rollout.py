@@ -45,6 +45,7 @@ from vaufic_jax.errors import Error
 from vaufic_jax.policy import WipingPolicy
 from vaufic_jax.scenes import surfaces
 from vaufic_jax.vision.camera import PRESETS
+from vaufic_jax.vision.depth_noise import DepthNoiseParams
 from vaufic_jax.vision.modes import vision_mode
 from vaufic_jax.vision.types import VisionConfigError
 
@@ -53,6 +54,22 @@ MAX_STEPS = 2**31 - 1  # the loop's step counters (`_Carry.k`, `fail_step`) are 
 
 class LoopConfigError(Error, ValueError):
     """The loop's configuration is inconsistent (rates, latencies, durations)."""
+
+
+def _check_depth_noise_params(p) -> None:
+    """LoopConfig.depth_noise_params: a DepthNoiseParams of Python numbers (static: part of
+    the jit cache key) inside the model's domain (`DepthNoiseParams.check`)."""
+    if not isinstance(p, DepthNoiseParams):
+        raise LoopConfigError(f"depth_noise_params must be DepthNoiseParams, got {p!r}")
+    for name, v in vars(p).items():
+        if isinstance(v, bool) or not isinstance(v, numbers.Real) or not math.isfinite(v):
+            raise LoopConfigError(
+                f"depth_noise_params.{name} must be a finite Python number (static), got {v!r}"
+            )
+    try:
+        p.check()
+    except VisionConfigError as e:
+        raise LoopConfigError(f"depth_noise_params: {e}") from e
 
 
 @pytree_dataclass
@@ -71,6 +88,9 @@ class LoopConfig:
     vision_period_steps / vision_latency_steps: the paper's 3 FPS and 300 ms at 1 kHz
       (333 steps = 3.003 FPS). The output a frame gives is held from capture + latency until
       the next frame's release; before the first release theta = l_s = 0.
+    depth_noise_params: the depth-noise model's parameters when depth_noise is on
+      (`vision.depth_noise.DepthNoiseParams`, Python floats: static; default the D435-like
+      values), e.g. `DepthNoiseParams(subpixel=0.16)` for twice the axial sigma.
     record_every: the trajectory keeps every n-th step (memory: 20 000 steps x batch).
     checkpoint: `jax.checkpoint` each step, so reverse mode stores one carry per step
       instead of every intermediate (needed for 20 s gradients; see tuning).
@@ -87,6 +107,7 @@ class LoopConfig:
     vision_latency_steps: int = static_field(default=300)
     camera_preset: str = static_field(default="64x48")
     depth_noise: bool = static_field(default=True)
+    depth_noise_params: DepthNoiseParams = static_field(default=DepthNoiseParams())
     record_every: int = static_field(default=10)
     checkpoint: bool = static_field(default=False)
     truncate_steps: int = static_field(default=0)
@@ -122,6 +143,7 @@ class LoopConfig:
             )
         if not isinstance(self.options, ControllerOptions):
             raise LoopConfigError(f"options must be ControllerOptions, got {self.options!r}")
+        _check_depth_noise_params(self.depth_noise_params)
         if not isinstance(self.smooth_contact, SmoothContactParams):
             raise LoopConfigError(
                 f"smooth_contact must be SmoothContactParams, got {self.smooth_contact!r}"

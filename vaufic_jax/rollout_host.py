@@ -35,7 +35,7 @@ from vaufic_jax.rollout import (
 )
 from vaufic_jax.vision.async_vision import AsyncVisionRunner
 from vaufic_jax.vision.camera import CameraIntrinsics
-from vaufic_jax.vision.depth_noise import DepthNoiseParams, add_noise_np
+from vaufic_jax.vision.depth_noise import add_noise_np
 from vaufic_jax.vision.mujoco_depth import SCENE_ONLY_GEOMGROUP, depth_mujoco
 
 
@@ -101,7 +101,7 @@ def rollout_host_vision(
     data = mujoco.MjData(model)
     ids = robot.robot_ids(model)
     intr = CameraIntrinsics.preset(config.camera_preset)
-    noise = DepthNoiseParams() if config.depth_noise else None
+    noise = config.depth_noise_params if config.depth_noise else None
     rng = np.random.default_rng(noise_seed)
     R_cam_at: dict[int, np.ndarray] = {}
     stats = HostVisionStats([], [], [], [])

@@ -21,7 +21,6 @@ import jax.numpy as jnp
 from vaufic_jax.scenes import grid
 from vaufic_jax.vision import oracle, pipeline_jax
 from vaufic_jax.vision.camera import CameraIntrinsics
-from vaufic_jax.vision.depth_noise import DepthNoiseParams
 from vaufic_jax.vision.types import VisionConfigError
 
 
@@ -51,7 +50,7 @@ def _capture_jax(m, d, surface, key, config, ids):
     p_cam = d.site_xpos[ids.camera_site]
     R_cam = d.site_xmat[ids.camera_site].reshape(3, 3)
     heights = m.hfield_data.reshape(grid.NROW, grid.NCOL) * grid.ELEVATION_M
-    noise = DepthNoiseParams() if config.depth_noise else None
+    noise = config.depth_noise_params if config.depth_noise else None
     depth = pipeline_jax.frame_jax(heights, p_cam, R_cam, intr, noise=noise, key=key)
     tool_c = R_cam.T @ (p_ee - p_cam)
     tool_axis_c = R_cam.T @ d.site_xmat[ids.ee_site].reshape(3, 3)[:, 2]
