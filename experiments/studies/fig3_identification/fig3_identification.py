@@ -42,9 +42,20 @@ import jax.numpy as jnp
 import numpy as np
 from vaufic_jax.scenes import surfaces
 
-from vaufic_jax import controller, experiment, metrics, outputs, robot, rollout, sensing
+from vaufic_jax import (
+    controller,
+    experiment,
+    metrics,
+    outputs,
+    passivity,
+    robot,
+    rollout,
+    sensing,
+)
 from vaufic_jax.contact import SmoothContactParams
+from vaufic_jax.controller import ControllerOptions
 from vaufic_jax.policy import paper_policy
+from vaufic_jax.vision.depth_noise import DepthNoiseParams
 
 DURATION_S = 20.0
 RECORD_EVERY = 10  # 10 ms samples
@@ -93,9 +104,19 @@ class Variant:
     note: str = ""
 
     def group(self) -> str:
-        parts = [f"{k}-{v}" for k, v in sorted(self.contact.items())]
-        parts += [f"{k}-{v}" for k, v in sorted(self.loop.items())]
+        parts = [f"{k}-{_label(v)}" for k, v in sorted(self.contact.items())]
+        parts += [f"{k}-{_label(v)}" for k, v in sorted(self.loop.items())]
         return "default" if not parts else "_".join(parts).replace(".", "p")
+
+
+def _label(v: Any) -> str:
+    """A loop value in a group's name: a dataclass by its fields that differ from its
+    defaults (`depth_noise_params-subpixel-0p16`), anything else as str."""
+    if dataclasses.is_dataclass(v):
+        d = type(v)()
+        return "-".join(f"{f.name}-{getattr(v, f.name)}" for f in dataclasses.fields(v)
+                        if getattr(v, f.name) != getattr(d, f.name)) or "default"  # fmt: skip
+    return str(v)
 
 
 # Joint torque bias patterns [N m] for the observer (a real Panda's sensors carry offsets
@@ -140,7 +161,68 @@ def variants() -> list[Variant]:
         V("vision_fast", "vision", loop={"vision_latency_steps": 33, "vision_period_steps": 33})
     ]
     out += [V("no_depth_noise", "vision", loop={"depth_noise": False})]
-    return out + combinations()
+    return out + combinations() + followup()
+
+
+# Today's depth noise (`DepthNoiseParams()`): subpixel 0.08 px, so the axial sigma
+# z^2 subpixel / (f_px B) is 0.084 mm at the flange camera's 0.15 m to the pad's contact
+# point (the start pose's camera site is 0.150 m from the ee site). The sweep scales it
+# 0.5x-4x through subpixel (sigma is linear in it): 4x is today's model at 0.3 m, or a
+# poorly textured part (0.32 px); 11x, a bound beyond this camera's geometry, is today's
+# model at 0.5 m (0.93 mm).
+NOISE_SCALES = (0.5, 2.0, 4.0, 11.0)
+CAMERA_DEPTH_M = 0.15
+
+
+def followup() -> list[Variant]:
+    """The two readings the first runs could not vary (issue 30 follow-up): the depth
+    noise's level (`LoopConfig.depth_noise_params`, sigma 0.5x-4x today's, 11x as a bound)
+    and the vision latency at the paper's 3 FPS (0 and 100 ms against 300 ms), each alone
+    and with the threshold at 0.2; the force tank's damping credit read as the paper writes it
+    (`ControllerOptions(damping_credit="both")`: the whole xdot^T D xdot to both tanks),
+    alone, from a 5 mm start and with the threshold at 0.2."""
+    V = Variant
+    base = DepthNoiseParams()
+    out = []
+    for k in NOISE_SCALES:
+        loop = {"depth_noise_params": DepthNoiseParams(subpixel=float(k * base.subpixel))}
+        out += [
+            V(f"depth_sigma_x{k:g}", "vision", loop=loop),
+            V(f"depth_sigma_x{k:g}+realign_rho=0.2", "combination", params={"realign_rho": 0.2},
+              loop=loop),
+        ]  # fmt: skip
+    for lat in (0, 100):
+        loop = {"vision_latency_steps": lat}
+        out += [
+            V(f"vision_latency={lat}ms", "vision", loop=loop),
+            V(f"vision_latency={lat}ms+realign_rho=0.2", "combination",
+              params={"realign_rho": 0.2}, loop=loop),
+        ]  # fmt: skip
+    # 30 FPS with a latency below its period: "vision_fast" (33 / 33) releases no frame,
+    # since the loop's capture at k = 33 moves the release step before the release is
+    # checked (theta = l_s = 0 throughout; README), so it is no vision, not fast vision.
+    out += [
+        V(
+            "vision_30fps_32ms",
+            "vision",
+            loop={"vision_latency_steps": 32, "vision_period_steps": 33},
+        ),
+    ]
+    # The default credit again, with its ledger (the first groups kept none): the pairs.
+    loop = {"options": ControllerOptions()}
+    out += [
+        V("credit_impedance_first", "tank_credit", loop=loop, note="the baseline, with its ledger"),
+        V("credit_impedance_first+clearance=0.005", "tank_credit", start={"clearance_m": 0.005},
+          loop=loop),
+    ]  # fmt: skip
+    loop = {"options": ControllerOptions(damping_credit="both")}
+    out += [
+        V("credit_both", "tank_credit", loop=loop,
+          note="the paper's literal damping credit: xdot^T D xdot to both tanks"),
+        V("credit_both+clearance=0.005", "combination", start={"clearance_m": 0.005}, loop=loop),
+        V("credit_both+realign_rho=0.2", "combination", params={"realign_rho": 0.2}, loop=loop),
+    ]  # fmt: skip
+    return out
 
 
 def combinations() -> list[Variant]:
@@ -236,7 +318,22 @@ def run_group(vs: list[Variant]) -> tuple[dict[str, np.ndarray], float]:
     traj = jax.block_until_ready(fn(params, scenes))
     wall = time.perf_counter() - t0
     arrays = {k: np.asarray(v) for k, v in vars(traj).items() if k != "ledger"}
+    arrays.update(_ledger_arrays(traj, params))
     return arrays, wall
+
+
+LEDGER_PREFIX = "ledger__"
+
+
+def _ledger_arrays(traj: Any, params: controller.ControllerParams) -> dict[str, np.ndarray]:
+    """Each variant's passivity ledger (`passivity.ledger_row`) and the two tanks' combined
+    excess (`passivity.combined_excess_j`), as `ledger__NAME` arrays (variants,)."""
+    init = (params.S_ti_0_j, params.S_tf_0_j)
+    lim = (params.S_ti_min_j, params.S_ti_max_j, params.S_tf_min_j, params.S_tf_max_j)
+    final = (traj.S_ti_j[:, -1], traj.S_tf_j[:, -1])
+    row = passivity.ledger_row(traj.ledger, final, init, lim)
+    row["combined_excess_j"] = passivity.combined_excess_j(traj.ledger, init, lim)
+    return {LEDGER_PREFIX + k: np.asarray(v) for k, v in row.items()}
 
 
 def _one(arrays: dict[str, np.ndarray], i: int) -> Any:
@@ -293,7 +390,12 @@ def realign_starts_s(t: np.ndarray, zeta: np.ndarray) -> list[float]:
 
 
 def score(tr: dict[str, np.ndarray], params: controller.ControllerParams) -> dict[str, Any]:
-    """Metrics, the C decomposition and the checks of `DESCRIPTION` for one run."""
+    """Metrics, the C decomposition and the checks of `DESCRIPTION` for one run (and its
+    passivity ledger where the group's file holds one: groups run after it was added)."""
+    ledger = {
+        k[len(LEDGER_PREFIX) :]: float(v) for k, v in tr.items() if k.startswith(LEDGER_PREFIX)
+    }
+    tr = {k: v for k, v in tr.items() if not k.startswith(LEDGER_PREFIX)}
     traj = rollout.Trajectory(**tr, ledger=None)
     m = metrics.trajectory_metrics(traj)
     t = tr["t_s"]
@@ -352,8 +454,15 @@ def score(tr: dict[str, np.ndarray], params: controller.ControllerParams) -> dic
         "x_err_z_ee_max_mm": float(1e3 * tr["x_err_ee"][late, 2].max()),
         "lateral_force_axis_max_n": float(np.abs(tr["f_true_ee"][late, :2]).max()),
         "x_err_z_ee_min_mm": float(1e3 * tr["x_err_ee"][late, 2].min()),
+        "S_tf_min_j": float(tr["S_tf_j"][late].min()),
+        "S_tf_end_j": float(tr["S_tf_j"][-1]),
+        "S_tf_min_after_full_j": float(tr["S_tf_j"][after_full].min())
+        if after_full.any()
+        else None,
+        "theta_mean_deg": float(np.rad2deg(np.mean(tr["theta_rad"][late]))),
     }
     return {
+        "ledger": ledger or None,
         "checks": checks,
         "n_checks": int(sum(checks.values())),
         "wiping": wiping,
@@ -489,6 +598,69 @@ def plot_friction(rows: list[dict[str, Any]], path: pathlib.Path) -> None:
     save_figure(fig, path, dpi=130)
 
 
+def plot_depth_noise(rows: list[dict[str, Any]], path: pathlib.Path) -> None:
+    """The depth noise's level against what the vision feeds the monitor: the mean of
+    xi theta and gamma l_s after 5 s, C's peak after 5 s against C_m, and the mean seen
+    angle theta, at 0 (no noise), 0.5x, 1x (today's), 2x and 4x the axial sigma, Table I."""
+    import matplotlib.pyplot as plt
+
+    from vaufic_jax.plots import save_figure
+
+    by = {r["variant"]["name"]: r for r in rows}
+    names = [("no_depth_noise", 0.0), ("baseline", 1.0)]
+    names += [(f"depth_sigma_x{k:g}", k) for k in NOISE_SCALES]
+    pts = sorted((k, by[n]["wiping"]) for n, k in names if n in by)
+    k = np.array([p[0] for p in pts])
+    w = [p[1] for p in pts]
+    n0 = DepthNoiseParams()
+    sig = 1e3 * CAMERA_DEPTH_M**2 * n0.subpixel / (n0.stereo_f_px * n0.baseline_m)
+    fig, (a, b) = plt.subplots(1, 2, figsize=(8.4, 3.2), constrained_layout=True)
+    a.plot(k, [x["C_terms_mean_abs"]["xi_theta"] for x in w], "o-", label=r"$\xi\theta$, mean")
+    a.plot(k, [x["C_terms_mean_abs"]["gamma_ls"] for x in w], "s-", label=r"$\gamma l_s$, mean")
+    a.plot(k, [x["C_max"] for x in w], "^--", color="k", label="C, max")
+    a.axhline(0.9, color="C3", ls="--", lw=0.8, label="$C_m$ = 0.9")
+    a.set_yscale("log")
+    a.set_xlabel(f"axial depth sigma / today's ({sig:.3f} mm at {CAMERA_DEPTH_M:g} m)")
+    a.set_ylabel("after 5 s [-]")
+    a.legend(fontsize=7, frameon=False)
+    b.plot(k, [x["theta_mean_deg"] for x in w], "o-", color="C2")
+    b.set_xlabel("axial depth sigma / today's")
+    b.set_ylabel(r"seen angle $\theta$, mean after 5 s [deg]")
+    fig.suptitle("the paper's experiment, Table I: the depth noise's level", fontsize=9)
+    save_figure(fig, path, dpi=130)
+
+
+# The tank-credit figure's runs: (name, label, style).
+CREDIT_RUNS = (
+    ("credit_impedance_first", "credited once (default), 15 mm start", ("C0", "-")),
+    ("credit_both", "credited to both (paper's text), 15 mm", ("C3", "-")),
+    ("credit_impedance_first+clearance=0.005", "credited once, 5 mm start", ("C0", "--")),
+    ("credit_both+clearance=0.005", "credited to both, 5 mm", ("C3", "--")),
+)
+
+
+def plot_tank_credit(traces: dict[str, dict[str, np.ndarray]], path: pathlib.Path) -> None:
+    """S_t,f [J] on linear axes under the two damping-credit readings, from the 15 mm and
+    the 5 mm start, with the paper's 2 J and the 1.9 J of the tanks' check."""
+    import matplotlib.pyplot as plt
+
+    from vaufic_jax.plots import save_figure
+
+    fig, ax = plt.subplots(figsize=(7.0, 3.2), constrained_layout=True)
+    for name, label, (color, ls) in CREDIT_RUNS:
+        if name in traces:
+            tr = traces[name]
+            ax.plot(tr["t_s"], tr["S_tf_j"], color=color, ls=ls, lw=1.1, label=label)
+    ax.axhline(2.0, color="k", lw=0.7, ls=":", label="2 J (the paper: S_t,f constant)")
+    ax.axhline(1.9, color="0.5", lw=0.6, ls=":", label="1.9 J (the check)")
+    ax.set_xlabel("t [s]")
+    ax.set_ylabel("$S_{t,f}$ [J]")
+    ax.set_ylim(1.5, 2.05)
+    ax.legend(fontsize=7, frameon=False, loc="lower right", ncol=2)
+    ax.set_title("the paper's experiment: the force tank under the two damping credits", fontsize=9)
+    save_figure(fig, path, dpi=130)
+
+
 def plot_compare(
     sel: list[tuple[str, dict[str, np.ndarray], controller.ControllerParams]], path: pathlib.Path
 ) -> None:
@@ -609,6 +781,8 @@ PANELS = {
                          "realign_rho=0.25"),
     "panels_dip.png": ("C_m=0.25+realign_rho=0.2", "C_m=0.35+realign_rho=0.2",
                        "mu=1.2+realign_rho=0.2", "start_y=0.069+realign_rho=0.2"),
+    "panels_followup.png": ("credit_impedance_first", "credit_both", "depth_sigma_x4",
+                            "vision_latency=0ms"),
 }  # fmt: skip
 
 
@@ -627,7 +801,7 @@ def table_md(rows: list[dict[str, Any]]) -> str:
     head = ("| variant | checks | rho_align = 1 at [s] | min after full | re-alignments after 5 s "
             "| rho_frc min | C max after 5 s (C_m) | lateral max [N] | motion MAE x/y/z [mm] "
             "| motion RMSE x/y/z [mm] | force MAE / RMSE [N] | true RMSE settled / min [N] "
-            "| S_t,f min [J] |")  # fmt: skip
+            "| S_t,f min / end [J] | tanks' combined excess [J] |")  # fmt: skip
     lines = [head, "|" + "---|" * (head.count("|") - 1)]
     for r in rows:
         w, m, v = r["wiping"], r["metrics"], r["variant"]
@@ -640,7 +814,8 @@ def table_md(rows: list[dict[str, Any]]) -> str:
             f"| {w['lateral_force_axis_max_n']:.1f} | {_fmt(m['motion_mae_mm'])} "
             f"| {_fmt(m['motion_rmse_mm'])} | {m['force_mae_n']:.2f} / {m['force_rmse_n']:.2f} "
             f"| {m['force_true_rmse_settled_n']:.2f} / {_fmt(m['force_true_min_settled_n'])} "
-            f"| {m['tank_force_j']['min']:.2f} |"
+            f"| {m['tank_force_j']['min']:.2f} / {w['S_tf_end_j']:.2f} "
+            f"| {_fmt(r['ledger'] and r['ledger']['combined_excess_j'], 3)} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -654,7 +829,9 @@ def summarize(out: pathlib.Path, gdir: pathlib.Path) -> None:
         for i, r in enumerate(doc["rows"]):
             r["group"] = g
             rows.append(r)
-            if r["variant"]["name"] in {n for cols in PANELS.values() for n in cols}:
+            if r["variant"]["name"] in {n for cols in PANELS.values() for n in cols} | {
+                c[0] for c in CREDIT_RUNS
+            }:
                 traces[r["variant"]["name"]] = {k: a[i] for k, a in arrays.items()}
     best = max(rows, key=lambda r: r["n_checks"])
     doc = {
@@ -674,11 +851,15 @@ def summarize(out: pathlib.Path, gdir: pathlib.Path) -> None:
     outputs.write_atomic(out / "study.md", text)
     plot_checks(rows, out / "checks.png")
     plot_friction(rows, out / "friction.png")
+    plot_depth_noise(rows, out / "depth_noise.png")
+    plot_tank_credit(traces, out / "tank_credit.png")
     for name, cols in PANELS.items():
         sel = [(c, traces[c], controller.make_params(**doc["rows"][c]["variant"]["params"]))
                for c in cols if c in traces]  # fmt: skip
         plot_compare(sel, out / name)
-    print(f"wrote {out / 'study.json'}, study.md, checks.png, friction.png, " + ", ".join(PANELS))
+    print(f"wrote {out / 'study.json'}, study.md, checks.png, friction.png, depth_noise.png, "
+          "tank_credit.png, "
+          + ", ".join(PANELS))  # fmt: skip
 
 
 if __name__ == "__main__":
