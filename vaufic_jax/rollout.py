@@ -87,7 +87,8 @@ class LoopConfig:
       parameters). docs/contact.md.
     vision_period_steps / vision_latency_steps: the paper's 3 FPS and 300 ms at 1 kHz
       (333 steps = 3.003 FPS). The output a frame gives is held from capture + latency until
-      the next frame's release; before the first release theta = l_s = 0.
+      the next frame's release; before the first release theta = l_s = 0. 0 <= latency <=
+      period (`vision_clock`).
     depth_noise_params: the depth-noise model's parameters when depth_noise is on
       (`vision.depth_noise.DepthNoiseParams`, Python floats: static; default the D435-like
       values), e.g. `DepthNoiseParams(subpixel=0.16)` for twice the axial sigma.
@@ -289,6 +290,33 @@ def init_carry(params, scene: Scene, policy, key, m: mjx.Model, config: LoopConf
                   jnp.asarray(config.n_steps, jnp.int32))  # fmt: skip
 
 
+def vision_clock(vis: VisionHold, k, capture_frame, period: int, latency: int) -> VisionHold:
+    """One step of the frame clock at step k: the frame in flight is released when due
+    (capture + latency), then a frame is captured when k % period == 0 (`capture_frame()
+    -> (n_s_0 (3,), l_s (), ok ())`, traced under `lax.cond`). Release before capture, so a
+    latency equal to the period releases each frame as the next is taken; latency 0
+    releases a frame in its own step."""
+
+    def release(vis):
+        due = (k == vis.release_step) & vis.pending_ok
+        return vis.replace(
+            n_s_0=jnp.where(due, vis.pending_n_s_0, vis.n_s_0),
+            l_s=jnp.where(due, vis.pending_l_s, vis.l_s),
+            ok=vis.ok | due,
+        )
+
+    vis = release(vis)
+    capture = (k % period) == 0
+    n_new, l_new, ok_new = jax.lax.cond(
+        capture, capture_frame, lambda: (vis.pending_n_s_0, vis.pending_l_s, vis.pending_ok)
+    )
+    vis = vis.replace(
+        pending_n_s_0=n_new, pending_l_s=l_new, pending_ok=ok_new,
+        release_step=jnp.where(capture, k + latency, vis.release_step),
+    )  # fmt: skip
+    return release(vis) if latency == 0 else vis
+
+
 def _env_step(params, scene, policy, key, m, config: LoopConfig, carry: _Carry):
     """One 1 kHz step; returns (carry, record)."""
     ids = robot.robot_ids(m)
@@ -305,23 +333,11 @@ def _env_step(params, scene, policy, key, m, config: LoopConfig, carry: _Carry):
     vis = carry.vis
     capture_frame = vision_mode(config.vision).capture
     if capture_frame is not None:
-        capture = (k % config.vision_period_steps) == 0
         kc = jax.random.fold_in(key, k)
-        n_new, l_new, ok_new = jax.lax.cond(
-            capture,
-            lambda: capture_frame(m, d, scene.surface, kc, config, ids),
-            lambda: (vis.pending_n_s_0, vis.pending_l_s, vis.pending_ok),
-        )
-        vis = vis.replace(
-            pending_n_s_0=n_new, pending_l_s=l_new, pending_ok=ok_new,
-            release_step=jnp.where(capture, k + config.vision_latency_steps, vis.release_step),
+        vis = vision_clock(
+            vis, k, lambda: capture_frame(m, d, scene.surface, kc, config, ids),
+            config.vision_period_steps, config.vision_latency_steps,
         )  # fmt: skip
-        release = (k == vis.release_step) & vis.pending_ok
-        vis = vis.replace(
-            n_s_0=jnp.where(release, vis.pending_n_s_0, vis.n_s_0),
-            l_s=jnp.where(release, vis.pending_l_s, vis.l_s),
-            ok=vis.ok | release,
-        )
 
     t = k.astype(p.dtype) * dt
     sensed = Sensed(

@@ -193,6 +193,31 @@ def test_the_loop_cuts_every_truncate_steps_over_record_every_blocks(monkeypatch
         cfg.replace(truncate_steps=15).validate()
 
 
+@pytest.mark.parametrize(("period", "latency"), [(5, 3), (5, 5), (5, 0), (1, 0), (1, 1)])
+def test_vision_clock_releases_each_frame_at_capture_plus_latency(period, latency):
+    """The frame clock alone (no loop compile): the controller holds, at step k, the frame
+    of the latest capture c (c % period == 0) with c + latency <= k; nothing before the
+    first release. latency = period included (a frame released as the next is taken)."""
+    n_steps = 23
+
+    def step(vis, k):
+        frame = lambda: (jnp.stack([k.astype(jnp.float32), 0.0, 0.0]), jnp.float32(k), True)  # noqa: E731
+        vis = rollout.vision_clock(vis, k, frame, period, latency)
+        return vis, (vis.n_s_0[0], vis.l_s, vis.ok)
+
+    z = jnp.zeros(())
+    vis0 = rollout.VisionHold(
+        n_s_0=jnp.zeros(3), l_s=z, ok=jnp.asarray(False), pending_n_s_0=jnp.zeros(3),
+        pending_l_s=z, pending_ok=jnp.asarray(False), release_step=jnp.asarray(-1, jnp.int32),
+    )  # fmt: skip
+    _, (held_n, held_l, ok) = jax.lax.scan(step, vis0, jnp.arange(n_steps, dtype=jnp.int32))
+    for k in range(n_steps):
+        released = [c for c in range(0, k + 1, period) if c + latency <= k]
+        assert bool(ok[k]) == bool(released), k
+        want = released[-1] if released else 0
+        assert float(held_n[k]) == want and float(held_l[k]) == want, (k, float(held_n[k]))
+
+
 def test_config_errors():
     with pytest.raises(rollout.LoopConfigError, match="latency"):
         rollout.LoopConfig(vision_latency_steps=400, vision_period_steps=333).validate()

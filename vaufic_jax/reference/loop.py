@@ -19,7 +19,8 @@ and it does each step the same way (module docstring of `rollout`):
 so the integration is the one MJX does (mjx.step's work after the controller), in float64.
 Vision: "oracle" is `vision.oracle`'s segment normal under the ee (as the MJX loop's oracle
 mode: normal into the surface, l_s = 0), "none" keeps theta = l_s = 0. A frame is
-captured at k % period == 0 and released at capture + latency.
+captured at k % period == 0 and released at capture + latency (released before the next
+capture, so latency = period works).
 
 Contact: "mujoco" is C MuJoCo's collision of the pad spheres with the height field (MJX has
 its own, with 2-3 duplicate contacts per sphere); "mujoco_analytic" moves each pad sphere's
@@ -255,12 +256,14 @@ def reference_rollout(
         w_0 = -np.linalg.solve(J @ J.T + DEFAULT_WRENCH_DAMPING**2 * eye6, J @ r)
         f_ext_ee = np.concatenate([R.T @ w_0[:3], R.T @ w_0[3:]])
 
-        if vision == "oracle":
+        if vision == "oracle":  # release when due, then capture (rollout.vision_clock)
+            if k == vis["release"] and vis["pok"]:
+                vis.update(n=vis["pn"], l=vis["pl"], ok=True)
             if k % vision_period_steps == 0:
                 n_new = oracle.oracle_normal_0_np(surface, p, R[:, 2])
                 vis.update(pn=n_new, pl=0.0, pok=True, release=k + vision_latency_steps)
-            if k == vis["release"] and vis["pok"]:
-                vis.update(n=vis["pn"], l=vis["pl"], ok=True)
+                if vision_latency_steps == 0:
+                    vis.update(n=n_new, l=0.0, ok=True)
 
         sensed = dict(
             t_s=t, p_0_ee=p, R_0_ee=R, v_0_ee=v, J_0_ee=J, Lambda_0=Lam,
