@@ -198,9 +198,8 @@ def followup() -> list[Variant]:
             V(f"vision_latency={lat}ms+realign_rho=0.2", "combination",
               params={"realign_rho": 0.2}, loop=loop),
         ]  # fmt: skip
-    # 30 FPS with a latency below its period: "vision_fast" (33 / 33) releases no frame,
-    # since the loop's capture at k = 33 moves the release step before the release is
-    # checked (theta = l_s = 0 throughout; README), so it is no vision, not fast vision.
+    # 30 FPS with a latency below its period, beside "vision_fast" (33 / 33, latency =
+    # period; it released no frame before `rollout.vision_clock`'s fix, README).
     out += [
         V(
             "vision_30fps_32ms",
