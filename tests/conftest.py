@@ -33,7 +33,7 @@ if "xla_backend_optimization_level" not in os.environ.get("XLA_FLAGS", ""):
 # compiles are the one-device ones. Tests of several devices pass --devices K or set it.
 os.environ.setdefault("VAUFIC_CPU_DEVICES", "1")
 
-import vaufic_jax  # noqa: F401, E402  (first: sets XLA flags before jax is imported)
+import vaufic_jax  # noqa: F401  (first: sets XLA flags before jax is imported)
 
 # isort: split
 
