@@ -46,9 +46,11 @@ NUM_PROCESSES_ENV = "VAUFIC_NUM_PROCESSES"
 PROCESS_ID_ENV = "VAUFIC_PROCESS_ID"
 INIT_TIMEOUT_S = 60
 HEARTBEAT_TIMEOUT_S = 30
+HEARTBEAT_ENV = "VAUFIC_HEARTBEAT_TIMEOUT_S"  # overrides HEARTBEAT_TIMEOUT_S (s)
 # How long a finished process waits at exit for the others to finish (process 0 writes the
-# results after the last rows came in).
-SHUTDOWN_TIMEOUT_S = 120
+# results after the last rows came in: rows.csv, the summary and the plots, over a minute on
+# a loaded machine). A peer that dies meanwhile is noticed by its heartbeats, not by this.
+SHUTDOWN_TIMEOUT_S = 600
 POLL_S = 2.0  # a row exchange checks its peers' liveness this often
 _KEY_PREFIX = "vaufic_jax/exchange"
 
@@ -133,12 +135,15 @@ def initialize(
     settings: Settings,
     *,
     init_timeout_s: int = INIT_TIMEOUT_S,
-    heartbeat_timeout_s: int = HEARTBEAT_TIMEOUT_S,
+    heartbeat_timeout_s: int | None = None,
 ) -> None:
     """Join the run (`jax.distributed.initialize`), before any JAX computation. On a CPU
     backend the cross-process collectives are gloo's (the rows do not need them, JAX's own
-    helpers such as `multihost_utils` do). A single process (num_processes 1) joins nothing."""
+    helpers such as `multihost_utils` do). A single process (num_processes 1) joins nothing.
+    heartbeat_timeout_s: None: VAUFIC_HEARTBEAT_TIMEOUT_S, else HEARTBEAT_TIMEOUT_S."""
     settings.validate()
+    if heartbeat_timeout_s is None:
+        heartbeat_timeout_s = int(os.environ.get(HEARTBEAT_ENV, HEARTBEAT_TIMEOUT_S))
     if settings.num_processes == 1:
         return
     import jax
