@@ -175,6 +175,7 @@ def run_command(main) -> None:
 
     try:
         cli.run(main)
+        shutdown()
         return
     except SystemExit as e:
         code = e.code if isinstance(e.code, int) else (0 if e.code is None else 1)
@@ -186,6 +187,27 @@ def run_command(main) -> None:
         sys.stderr.flush()
         os._exit(code)
     sys.exit(code)
+
+
+def shutdown(linger_s: float = 2.0) -> None:
+    """Leave the run at the end (what `jax.distributed.shutdown` does at exit), with process
+    0's coordination service kept `linger_s` after the shutdown barrier: the others' last
+    calls to it must return before it goes, or the runtime aborts them (seen: a follower
+    killed with "Terminating process ..." after a complete run)."""
+    from jax._src import distributed as jd
+
+    st = jd.global_state
+    if st.client is None:
+        return
+    if st.preemption_sync_manager:
+        st.preemption_sync_manager.shutdown()
+        st.preemption_sync_manager = None
+    st.client.shutdown()  # the barrier: every process gets here
+    st.client = None
+    if st.service is not None:
+        time.sleep(linger_s)
+        st.service.shutdown()
+        st.service = None
 
 
 def process_count() -> int:
