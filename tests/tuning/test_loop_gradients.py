@@ -203,7 +203,10 @@ def test_heldout_in_the_reference_loop_matches_the_mjx_loop():
     ref = tuning.heldout(cfg, cand, vision="oracle", contact="smooth", loop="reference")
     assert ref["loop"] == "reference" and ref["vision"] == "oracle"
     a, b = mjx["table1"]["per_env"][0], ref["table1"]["per_env"][0]
-    assert a.keys() == b.keys() and b["failed"] == 0.0
+    # The same metrics; the MJX loop adds its passivity ledger's excess (the C reference
+    # loop keeps no ledger).
+    assert a.keys() - b.keys() == {"passivity_excess_j"} and b.keys() <= a.keys()
+    assert a["passivity_excess_j"] == 0.0 and b["failed"] == 0.0
     for k in ("motion_mae_x_mm", "motion_mae_y_mm", "force_mae_n", "impact_peak_n"):
         assert abs(a[k] - b[k]) <= 0.05 * abs(a[k]) + 1e-3, (k, a[k], b[k])
     with pytest.raises(tuning.TuningError, match="loop"):
