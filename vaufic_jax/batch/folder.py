@@ -139,15 +139,21 @@ def evaluate_to(
     budget.check(estimate(config, len(idx)), device=device, max_hours=max_hours)
     if distributed.process_count() > 1:
         if distributed.process_index() != 0:
-            return _follow(config, idx, chunks, cache=cache)
+            res = _follow(config, idx, chunks, cache=cache)
+            distributed.exchange(b"", what="folder written")  # leave with process 0
+            return res
         send = _PlanSender()
         try:
-            return _write(out_dir, config, idx, indices, chunks, force, cache, progress,
-                          on_start, send_plan=send)  # fmt: skip
+            res = _write(out_dir, config, idx, indices, chunks, force, cache, progress,
+                         on_start, send_plan=send)  # fmt: skip
         except BaseException as e:
             if not send.sent:  # the others wait for the plan: tell them why there is none
                 send(error=f"{type(e).__name__}: {e}")
             raise
+        # The others wait here, not at the runtime's shutdown barrier (whose calls time out
+        # while this process writes rows.csv and the plots on a loaded machine).
+        distributed.exchange(b"written", what="folder written")
+        return res
     return _write(out_dir, config, idx, indices, chunks, force, cache, progress, on_start)
 
 
