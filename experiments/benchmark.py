@@ -6,16 +6,20 @@
 Writes DIR/throughput.json and DIR/throughput_<contact>.png, all measured in the same run,
 for each contact model of --contact (contact.CONTACT_MODELS; both by default):
 - the MJX loop, jit(vmap(rollout)) on the paper's experiment (the same scene in every env),
-  env-steps/s per batch size, lowering and compile times apart from run time (the best of
-  the runs after the first); memory per batch: XLA's buffers of the compiled program
-  (arguments, outputs, temporaries), the process's peak RSS while it runs (sampled) and
-  while it compiles (getrusage), and on GPU the allocator's peak. Each batch size runs in its
+  its batch sharded over every device (on a CPU-only machine one XLA CPU device per core:
+  `vaufic_jax._xla_flags`; --devices K for the first K), and at the best batch again on one
+  device (`all_devices_over_one_device`), env-steps/s per batch size, lowering and compile
+  times apart from run time (the best of the runs after the first); memory per batch:
+  XLA's buffers of the compiled program (arguments, outputs, temporaries), the process's
+  peak RSS while it runs (sampled) and while it compiles (getrusage), and on GPU the
+  allocator's peak. Each batch size runs in its
   own subprocess, so high-water marks and failures do not leak between sizes (every size
   compiles anyway);
 - the reference loop (`vaufic_jax.reference`: Python over C MuJoCo, numpy float64
   controller), steps/s, one core. It has no depth pipeline: with --vision jax it still uses
   the oracle normal, which favours the reference;
-- the physics-only ceiling: `mujoco.rollout` (C, open loop, all cores) on the same model,
+- the physics-only ceiling: `mujoco.rollout` (C, open loop, --threads: by default as many
+  threads as cores, the loop's device count on a CPU-only machine) on the same model,
   from the reference's final state (in contact, pressing 15 N) with its torque held
   constant, and from the start (out of contact) with gravity compensation. For "smooth" the
   model has MuJoCo's constraints switched off, as the loop does, so the ceiling leaves out the
@@ -58,9 +62,11 @@ import jax.numpy as jnp
 import mujoco
 import mujoco.rollout
 import numpy as np
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 from mujoco import mjx
 
-from vaufic_jax import cli, controller, experiment, outputs, report, rollout
+from vaufic_jax import _xla_flags, cli, controller, experiment, outputs, report, rollout
 from vaufic_jax.contact import CONTACT_MODELS, contact_model, mujoco_analytic, smooth
 from vaufic_jax.plots import save_figure
 from vaufic_jax.policy import paper_policy
@@ -176,16 +182,29 @@ def _batched(tree, n: int):
     return jax.tree.map(lambda a: jnp.broadcast_to(jnp.asarray(a), (n, *jnp.shape(a))), tree)
 
 
+def loop_devices(batch: int, devices: int | None) -> tuple:
+    """The devices the loop's batch is sharded over: the first `devices` (None: all of
+    `jax.devices()`: on a CPU-only machine one per core), fewer where the batch does not
+    divide by their count (the largest count that divides it)."""
+    avail = jax.devices()[: devices or None]
+    k = max(d for d in range(1, len(avail) + 1) if batch % d == 0)
+    return tuple(avail[:k])
+
+
 def _loop_program(args):
-    """jit(vmap(rollout)) on the paper's experiment at batch args.batch, its inputs, the C
-    model, the config and the scene."""
+    """jit(vmap(rollout)) on the paper's experiment at batch args.batch, sharded over
+    `loop_devices` along the batch, its inputs, the C model, the config and the scene."""
     cm, scene, params, policy, cfg = _setup(args.duration, args.vision, args.contact)
     m = rollout.put_model(cm)
+    mesh = Mesh(np.asarray(loop_devices(args.batch, args.devices)), ("batch",))
+    batch, repl = NamedSharding(mesh, P("batch")), NamedSharding(mesh, P())
     fn = jax.jit(
         jax.vmap(
             lambda p, s, k: rollout.rollout(p, s, policy, k, model=m, config=cfg),
             in_axes=(None, 0, 0),
-        )
+        ),
+        in_shardings=(repl, batch, batch),
+        out_shardings=batch,
     )
     n = args.batch
     inputs = (params, _batched(scene, n), jax.random.split(jax.random.PRNGKey(0), n))
@@ -216,6 +235,7 @@ def worker_loop(args) -> dict:
         failed_envs=int(np.asarray(traj.failed).sum()),
         in_contact_fraction=float(np.asarray(traj.in_contact).mean()),
     )
+    res["devices"] = len(loop_devices(args.batch, args.devices))
     return _rate(res, args.batch, cfg.n_steps, min(runs[1:]) if args.repeats else runs[0])
 
 
@@ -240,7 +260,11 @@ def worker_profile(args, rounds: int = 2) -> dict:
 
     n = args.batch
     d_in = {k: (_batched(data(v), n),) for k, v in states.items()}  # "contact", "free"
-    step_c, res = _compile(jax.jit(jax.vmap(run)), d_in["contact"])
+    # mjx.step alone sharded as the loop is (`loop_devices`): both on the same cores
+    mesh = Mesh(np.asarray(loop_devices(n, args.devices)), ("batch",))
+    sharded = NamedSharding(mesh, P("batch"))
+    step_fn = jax.jit(jax.vmap(run), in_shardings=sharded, out_shardings=sharded)
+    step_c, res = _compile(step_fn, d_in["contact"])
     loop_c, loop_res = _compile(loop_fn, loop_inputs)  # a cache hit: the sweep compiled it
     _timed(loop_c, loop_inputs)
     for v in d_in.values():
@@ -266,8 +290,12 @@ def worker_profile(args, rounds: int = 2) -> dict:
     )
 
 
-def _spawn(mode: str, batch: int, args, state_file: pathlib.Path | None = None) -> dict:
+def _spawn(
+    mode: str, batch: int, args, state_file: pathlib.Path | None = None, devices: int | None = None
+) -> dict:
     cmd = [sys.executable, __file__, "--worker", mode, "--batch", str(batch)]
+    devices = args.devices if devices is None else devices
+    cmd += [] if devices is None else ["--devices", str(devices)]
     cmd += ["--duration", str(args.duration), "--vision", args.vision]
     cmd += ["--repeats", str(args.repeats), "--contact", args.contact]
     cmd += ["--out", str(args.out)] + (["--state", str(state_file)] if state_file else [])
@@ -444,6 +472,10 @@ def measure_mode(args, contact: str, batches: list[int]) -> dict:
             )  # fmt: skip
     ok = [r for r in loop if "error" not in r]
     best = max(ok, key=lambda r: r["env_steps_per_s"]) if ok else None
+    one_device = None
+    if best is not None and best.get("devices", 1) > 1:  # the same batch on one device
+        print(f"[{contact}] MJX loop, batch {best['batch']}, one device ...", flush=True)
+        one_device = _spawn("loop", best["batch"], args, devices=1)
     # The machine's load changes over the sweep: time the reference and the C ceiling again
     # and compare against the faster of the two (a conservative speedup and fraction).
     ref_after, _ = measure_reference(cm, scene, params, policy, cfg, warm=False)
@@ -471,6 +503,7 @@ def measure_mode(args, contact: str, batches: list[int]) -> dict:
         reference=ref,
         c_ceiling=ceiling,
         mjx_loop=loop,
+        mjx_loop_one_device=one_device,
     )  # fmt: skip
     if best is not None and not args.no_profile:
         state_file = args.cache_dir / f"profile_states_{contact}.json"  # the worker's input
@@ -491,7 +524,14 @@ def measure_mode(args, contact: str, batches: list[int]) -> dict:
             reference_fraction_of_c_ceiling=ref["steps_per_s"] / c,
             reference_steps_per_s=ref["steps_per_s"],
             c_ceiling_contact_env_steps_per_s=c,
+            best_devices=best.get("devices", 1),
+            c_ceiling_threads=args.threads,
         )
+        if one_device is not None and "error" not in one_device:
+            summary.update(
+                one_device_env_steps_per_s=one_device["env_steps_per_s"],
+                all_devices_over_one_device=best["env_steps_per_s"] / one_device["env_steps_per_s"],
+            )
         prof = out.get("profile", {})
         if "env_steps_per_s_by_program" in prof:
             rate = prof["env_steps_per_s_by_program"]
@@ -519,7 +559,12 @@ def main() -> None:
         help=f"comma list of contact models ({', '.join(sorted(CONTACT_MODELS))})",
     )  # fmt: skip
     ap.add_argument("--repeats", type=int, default=1, help="timed runs after the first")
-    ap.add_argument("--threads", type=int, default=os.cpu_count(), help="mujoco.rollout threads")
+    ap.add_argument("--threads", type=int, default=_xla_flags.usable_cores(),
+                    help="mujoco.rollout threads (default: the cores, as many as the loop's "
+                    "CPU devices)")  # fmt: skip
+    ap.add_argument("--devices", type=int, default=None,
+                    help="shard the MJX loop's batch over the first K devices (default: all; "
+                    "on a CPU-only machine one per core); at the best batch it also runs on one")  # fmt: skip
     ap.add_argument("--worker-timeout", type=float, default=1800.0, help="s per batch size")
     ap.add_argument("--no-profile", action="store_true", help="skip mjx.step alone vs the loop")
     ap.add_argument("--worker", choices=["loop", "profile"], help=argparse.SUPPRESS)
