@@ -64,7 +64,7 @@ def estimate(cfg: TunerConfig) -> budget.Estimate:
     )
     record_every = train_loop.record_every
     train_steps, eval_steps = train_loop.n_steps, eval_loop.n_steps
-    devices = tuple(jax.devices())
+    devices = tuple(jax.devices())[:1]  # the tuners' rollouts run on one device (not sharded)
     n_train = cfg.n_train * len(cfg.contacts)
     train = budget.estimate(
         n_envs=n_train, chunk_size=min(cfg.env_batch, n_train), n_steps=train_steps,
