@@ -34,7 +34,7 @@ def pytree_dataclass(cls: type[T]) -> type[T]:
 
 
 def _to_jax(x: Any) -> Any:
-    return x if isinstance(x, (jax.Array, bool)) else jnp.asarray(x)
+    return x if isinstance(x, (jax.Array, bool, str)) else jnp.asarray(x)
 
 
 def array_args(fn: F) -> F:
@@ -42,9 +42,9 @@ def array_args(fn: F) -> F:
     scalars, numpy arrays, lists of numbers; inside pytrees too) becomes a JAX array before
     `fn` runs, so a call with Python floats or numpy arrays computes what the call with JAX
     arrays computes, in the library's dtype (numpy float64 -> float32 unless x64 is on).
-    JAX arrays and tracers pass unchanged, and so do Python bools (static switches such as
-    `tanks.impedance_tank(..., guarded=False)`); static pytree fields (options) are not
-    leaves."""
+    JAX arrays and tracers pass unchanged, and so do Python bools and strings (static
+    switches such as `tanks.impedance_tank(..., guarded=False)` or a reading's name); static
+    pytree fields (options) are not leaves."""
 
     @functools.wraps(fn)
     def wrapped(*args: Any, **kwargs: Any) -> Any:

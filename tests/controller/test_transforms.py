@@ -209,6 +209,14 @@ TRANSFORM_CASES = [
             *(_u(r, lo=0.1, hi=2) for _ in range(6)),
         ),
     ),
+    *(
+        (
+            f"tanks.force_damping_credit_w[{reading}]",
+            lambda P, b, reading=reading: tanks.force_damping_credit_w(P, b, reading),
+            lambda r: (_u(r, lo=0, hi=5), _u(r, lo=0, hi=1)),
+        )
+        for reading in ("impedance_first", "both")
+    ),
     (
         "tanks.valves",
         tanks.valves,

@@ -54,6 +54,7 @@ class TankStep:
     discarded_w: jnp.ndarray  # () power the upper limit discards [W]
 
 
+@array_args
 def force_damping_credit_w(P_damp_w, beta_i, reading: str = "impedance_first"):
     """The damping power offered to the force tank [W] (before its lambda beta_f gate).
 
