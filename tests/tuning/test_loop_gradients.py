@@ -34,6 +34,10 @@ FD_STEP = 1e-5  # log-space step of the float64 differences
 # 2026-12-15) up to 3.2 % on d/d K_p,z (Intel Xeon): the stiff first impact at ~0.09 s, whose
 # sensitivity to the pad's approach speed the 110 ms horizon ends inside of.
 F32_VS_F64_RTOL = 0.05
+# The population's call and the reference's are two XLA programs (vmapped over candidates or
+# not): float32 rounding, amplified by the contact as above (seen 0.4 % on the smooth
+# contact's "contact" term in CI at -O0, within 1e-4 before).
+CROSS_PROGRAM_RTOL = 1e-2
 GRAD_HORIZON_S = 0.2  # first contact at ~0.09 s: 110 ms of contact, before the first
 # vision release (300 ms latency), so theta = l_s = 0
 GRAD_NAMES = ("K_max_ee", "C_m", "alpha", "K_p")
@@ -167,10 +171,14 @@ def test_cmaes_contact_ensemble_through_the_real_loop(tmp_path: pathlib.Path):
     table1 = tuning.from_params(controller.make_params(), cfg.names)
     loss, info = f(jax.tree.map(lambda v: v[None], table1), scenes, keys)
     per_model = []
-    for c, ref in zip(cfg.contacts, refs, strict=True):
+    for j, (c, ref) in enumerate(zip(cfg.contacts, refs, strict=True)):
         terms = {t: info["terms"][f"{t}@{c}"][0] for t in tuning.LossConfig.TERMS}
-        for t in tuning.LossConfig.TERMS:  # float32, batched differently: rounding only
-            np.testing.assert_allclose(terms[t], ref[t], rtol=1e-4, atol=1e-6, err_msg=f"{c} {t}")
+        for t in tuning.LossConfig.TERMS:  # the same rollouts, two float32 programs
+            np.testing.assert_allclose(
+                terms[t], ref[t], rtol=CROSS_PROGRAM_RTOL, atol=1e-6, err_msg=f"{c} {t}"
+            )
+        other = refs[1 - j]["impact"]  # ... and not the other contact model's reference
+        assert np.all(np.abs(terms["impact"] - other) > 5 * CROSS_PROGRAM_RTOL * np.abs(other)), c
         scored = tuning.loss.relative_terms(terms, ref)
         per_model.append(tuning.loss.weighted(scored, cfg.loss))
     np.testing.assert_allclose(info["loss"][0], np.mean(per_model, axis=0), rtol=1e-5)
