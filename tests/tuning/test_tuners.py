@@ -158,6 +158,35 @@ def test_adam_backtracks_from_a_failing_step_and_stops(tmp_path: pathlib.Path):
     assert any(e["n_ok"] < 2 for e in blind.history)
 
 
+def test_adam_descends_past_a_curvature_that_fails_from_the_start(tmp_path: pathlib.Path):
+    """One of 3 training curvatures fails at every point (`_fake_loss`'s bad = 1): a step
+    must keep the others and lower their mean. Before 2026-12-24 any failure rejected the
+    step, and a 64-curvature run whose start failed one never moved (docs/tuning.md)."""
+    cfg = tuning.TunerConfig(
+        names=("K_max_ee", "C_m"), steps=8, n_train=3, learning_rate=0.1, lr_decay=1.0,
+        backtrack=2,
+    )  # fmt: skip
+    data = ((jnp.array([0.2, 0.4, 0.3]), jnp.array([0.0, 0.0, 1.0])), jnp.zeros((3, 2), jnp.uint32))
+    vg = tuning.make_value_and_grad(_fake_loss)
+    res = tuning.tune(cfg, tmp_path, progress=False, value_and_grad=vg, data=data)
+    h = res.history
+    assert all(e["n_ok"] == 2 and e["env_ok"] == [True, True, False] for e in h)
+    acc = [e for e in h if e["accepted"]]
+    assert len(acc) >= 4 and np.all(np.diff([e["loss"] for e in acc]) < 0)
+    assert res.best_step == acc[-1]["step"] and acc[-1]["loss"] < 0.9 * h[0]["loss"]
+    # A history written before env_ok: the rule of then (every curvature must succeed).
+    old = [{k: v for k, v in h[0].items() if k != "env_ok"}]
+    assert tuning.adam.anchor_ok(old, 3).all()
+    assert tuning.adam.anchor_ok(h, 3).tolist() == [True, True, False]
+
+
+def test_best_entry_prefers_the_most_curvatures_ok_then_the_lowest_loss():
+    h = [{"loss": 1.0, "n_ok": 3}, {"loss": 0.5, "n_ok": 2}, {"loss": 0.8, "n_ok": 3},
+         {"loss": float("nan"), "n_ok": 3}]  # fmt: skip
+    assert tuning.adam.best_entry(h) is h[2]
+    assert tuning.adam.best_entry(h[1:2]) is h[1] and tuning.adam.best_entry([]) is None
+
+
 def test_tuner_config_new_fields_validate_and_old_files_keep_their_meaning():
     with pytest.raises(tuning.TuningError, match="lr_decay"):
         tuning.TunerConfig(lr_decay=0.0).validate()

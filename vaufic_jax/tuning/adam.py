@@ -9,18 +9,21 @@ on the default objective (docs/tuning.md, "Why these defaults"):
 - Step size: cosine decay from `learning_rate` to `lr_decay` x it over `lr_decay_steps`
   accepted steps (`optax.cosine_decay_schedule`; lr_decay 1: constant). At a constant 0.1
   the default objective's loss stopped falling after 8 steps and rose again.
-- Backtracking: a point is accepted only if every training curvature's rollout succeeded
-  and the mean loss is no higher than at the last accepted point (the loss is evaluated at
-  theta itself, without noise, for every estimator). Otherwise the step from the accepted
-  point is halved and the new point evaluated, up to `backtrack` times; then the run stops
-  (no descent along adam's direction). backtrack None accepts every step (as before
-  2026-12-15). Without it, a step that makes one curvature fail
-  drops that curvature from the mean (a failed rollout has no gradient), so the loss seems
-  to fall while the gains break it (measured: one of 4 curvatures lost at step 6-12).
+- Backtracking: a point is accepted only if every training curvature that succeeded at
+  the last accepted point (the anchor) still succeeds, and the mean loss over those
+  curvatures is no higher than the anchor's (the loss is evaluated at theta itself, without
+  noise, for every estimator). Otherwise the step from the anchor is halved and the new
+  point evaluated, up to `backtrack` times; then the run stops (no descent along adam's
+  direction). backtrack None accepts every step (as before 2026-12-15). Without it, a step
+  that makes one curvature fail drops that curvature from the mean (a failed rollout has no
+  gradient), so the loss seems to fall while the gains break it (measured: one of 4
+  curvatures lost at step 6-12). A curvature that already fails at the start stays out of
+  the comparison until a step makes it succeed; before 2026-12-24 any failure rejected the
+  step, so a start that failed one of 64 curvatures could never move (docs/tuning.md).
 
-Each evaluation, accepted or not, is a step of the history and costs its rollouts. The
-result keeps the evaluated step of lowest loss with every curvature ok
-(`TuneResult.best_params`): with backtracking, the last accepted one.
+Each evaluation, accepted or not, is a step of the history (with its per-curvature `env_ok`)
+and costs its rollouts. The result (`TuneResult.best_params`) is, with backtracking, the last
+accepted point; without it, `best_entry`'s.
 """
 
 from __future__ import annotations
@@ -144,10 +147,24 @@ def step_key(cfg: TunerConfig, base: controller.ControllerParams) -> tuple:
             compile_cache.array_digest(base))  # fmt: skip
 
 
-def best_entry(history: list[dict], n_envs: int) -> dict | None:
-    """The history entry of lowest loss among those where every environment was ok."""
-    ok = [h for h in history if np.isfinite(h["loss"]) and h["n_ok"] == n_envs]
-    return min(ok or history, key=lambda h: h["loss"]) if history else None
+def best_entry(history: list[dict]) -> dict | None:
+    """The history entry of lowest finite loss among those with the most environments ok
+    (every environment, where some entry has them all), or None for an empty history."""
+    finite = [h for h in history if np.isfinite(h["loss"])] or history
+    if not finite:
+        return None
+    most = max(h["n_ok"] for h in finite)
+    return min((h for h in finite if h["n_ok"] == most), key=lambda h: h["loss"])
+
+
+def anchor_ok(history: list[dict], n_envs: int) -> np.ndarray:
+    """(n_envs,) bool: the curvatures that succeeded at the last accepted entry, those that
+    a step must keep (module doc, backtracking). A history written before `env_ok` was
+    recorded: every curvature (the rule of then)."""
+    accepted = [h for h in history if h["accepted"]]
+    if not accepted or "env_ok" not in accepted[-1]:
+        return np.ones(n_envs, bool)
+    return np.asarray(accepted[-1]["env_ok"], bool)
 
 
 def tune_adam(
@@ -224,11 +241,12 @@ def tune_adam(
         loss = float(loss)
         wall = time.perf_counter() - t1
         ok = np.asarray(info["ok"])
-        first = not history
+        kept = anchor_ok(history, len(ok))  # those the anchor had: none may fail now
+        on_kept = float(np.mean(np.asarray(info["loss"])[kept])) if kept.any() else -np.inf
         accepted = (
-            first
+            not history
             or cfg.backtrack is None
-            or (bool(np.all(ok)) and loss <= float(search["anchor_loss"]))
+            or (bool(np.all(ok[kept])) and on_kept <= float(search["anchor_loss"]))
         )
         history.append(
             {
@@ -239,6 +257,7 @@ def tune_adam(
                 "terms": {k: float(np.mean(np.asarray(v)[ok])) if np.any(ok) else None
                           for k, v in info["terms"].items()},
                 "n_ok": int(np.sum(ok)),
+                "env_ok": ok.tolist(),
                 "grad_norm": float(optax.tree.norm(grad)),
                 "env_grad_norm": np.asarray(info["grad_norm"]).tolist(),
                 "env_clip_scale": np.asarray(info["clip_scale"]).tolist(),
@@ -265,7 +284,8 @@ def tune_adam(
             bar.update(1)
     if bar is not None:
         bar.close()
-    best = best_entry(history, n)
+    accepted = [h for h in history if h["accepted"]]
+    best = accepted[-1] if cfg.backtrack is not None and accepted else best_entry(history)
     best_params = params_from_values(best["params"]) if best else to_params(theta, base)
     return TuneResult(
         theta, to_params(theta, base), history, compile_s, step0,

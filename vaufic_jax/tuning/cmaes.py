@@ -177,7 +177,6 @@ def tune_cmaes(
         from tqdm import tqdm
 
         bar = tqdm(total=cfg.steps, initial=min(gen0, cfg.steps), desc="cma-es", unit="gen")
-    n = len(keys)
     for gen in range(gen0, cfg.steps):
         t1 = time.perf_counter()
         pop, proj, violation, state = ask(state, gen)
@@ -215,7 +214,7 @@ def tune_cmaes(
     if bar is not None:
         bar.close()
     mean = project(es.get_mean(state))
-    best = best_entry(history, n)
+    best = best_entry(history)
     best_params = params_from_values(best["params"]) if best else to_params(mean, base)
     return TuneResult(
         mean, to_params(mean, base), history, compile_s, gen0,

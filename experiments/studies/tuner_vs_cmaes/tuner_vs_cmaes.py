@@ -253,7 +253,7 @@ def assemble(a: argparse.Namespace) -> dict:
         return None if found is None else outputs.read_json(found / "params.json")["history"]
 
     def run(seed, hist, per_entry):
-        best = tuning.adam.best_entry(hist, a.n_train)
+        best = tuning.adam.best_entry(hist)
         return {"seed": seed, **_curve(hist, per_entry), "params": best["params"]}
 
     per_step = a.assemble * a.n_train
