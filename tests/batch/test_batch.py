@@ -167,14 +167,14 @@ def test_the_run_programs_key_tells_a_schedule_from_fixed_gains():
 
     cache = ProgramCache()
     cfg = CFG.validate()
-    envs = {"x": jax.ShapeDtypeStruct((4,), jnp.float32)}  # the key's part, not compiled
+    envs = ("prepared", ("flat",))  # the environments' part of the key, not compiled
     fixed = make_params()
     sched = tuning.load_params(ROOT / "tuning" / "results" / "schedule_linear" / "summary.json")
     assert fixed.schedule is None and sched.schedule is not None
     keys = []
     for params in (fixed, sched):
         args = (params, sensing.observer_params(), checks.limits(cfg.criteria, params))
-        keys.append(running._run_program(cache, cfg, 4, envs, running._shapes(args))[0])
+        keys.append(running._run_program(cache, cfg, 4, envs, None, running._shapes(args))[0])
     assert keys[0] != keys[1]
 
 

@@ -143,19 +143,14 @@ def test_batch_program_keys_are_stable_text_and_name_the_settings():
     cfg = BatchConfig(n=4, vision="oracle", duration_s=0.3, devices=1).validate()
     cache = ProgramCache()
     size = cfg.rounded_chunk()
-    m = cache.model()  # outside the trace (a model first built inside it would hold tracers)
-    envs = jax.eval_shape(
-        lambda: running.environments.make_envs(
-            m, jnp.uint32(0), jnp.zeros(size, jnp.int32), contact=cfg.contact
-        )
-    )
+    cache.model()  # outside a trace (a model first built inside it would hold tracers)
     params = cfg.controller_params()
     observer = running.sensing.observer_params(noise_std_nm=cfg.observer_noise_nm)
     args = running._shapes((params, observer, running.checks.limits(cfg.criteria, params)))
 
     def texts(c, pc):
         prep = running._prepare_program(pc, c, size)[0]
-        run = running._run_program(pc, c, size, envs, args)[0]
+        run = running._run_program(pc, c, size, *running._prepared_envs(pc, c, size), args)[0]
         return running.file_key(prep), running.file_key(run)
 
     a = texts(cfg, cache)
@@ -166,6 +161,16 @@ def test_batch_program_keys_are_stable_text_and_name_the_settings():
         assert b[1] != a[1], change  # the run program's key
     jitter = dataclasses.replace(cfg.start_jitter, xy_m=0.02)
     assert texts(dataclasses.replace(cfg, start_jitter=jitter), cache)[0] != a[0]
+
+    # The run program's key names the prepared environments by settings, not by their
+    # traced shapes: the settings it leaves out must change no shape.
+    def shapes(c):
+        s = running._prepared_envs(cache, c, size)[1]()
+        return jax.tree.structure(s), jax.tree.leaves(s)
+
+    for change in ({"kinds": ("flat", "step")}, {"start_jitter": jitter}):
+        other = dataclasses.replace(cfg, **change)
+        assert texts(other, cache)[1] == a[1] and shapes(other) == shapes(cfg), change
 
 
 _PROCESS = """

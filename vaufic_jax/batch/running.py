@@ -154,14 +154,37 @@ def _prepare_program(cache: ProgramCache, config: BatchConfig, size: int):
     return key, lambda: fn.lower(*args)
 
 
-def _run_program(cache: ProgramCache, config: BatchConfig, size: int, env_shapes, arg_shapes):
+def _prepared_envs(cache: ProgramCache, config: BatchConfig, size: int):
+    """(form, shapes()) of the environments that the prepare program makes, for the run
+    program's key and its lowering. The form is in the key because a user's surface
+    (FunctionSurface, GridSurface) is another program than the built-in Surface prepared
+    environments carry. Theirs are fixed by the package's source (in every kept program's
+    key) and the contact settings, so a kept program loads without tracing them (~5 s on 2
+    cores: docs/performance.md, "Compile time"). The kinds and the start jitter change no
+    shape and stay out, so one program serves every kind (`tests/repo/test_compile_whole.py`)."""
+    form = ("prepared", config.contact, config.smooth_contact)
+
+    def shapes():
+        return jax.eval_shape(
+            lambda: environments.make_envs(
+                cache.model(), jnp.uint32(0), jnp.zeros(size, jnp.int32),
+                kinds=tuple(config.kinds), start_jitter=config.start_jitter,
+                contact=config.contact, smooth_contact=config.smooth_contact,
+            )
+        )  # fmt: skip
+
+    return form, shapes
+
+
+def _run_program(
+    cache: ProgramCache, config: BatchConfig, size: int, env_form, env_shapes, arg_shapes
+):
+    """(key, lower) of the run program. env_form: what fixes the environments' shapes in the
+    key; env_shapes() -> their ShapeDtypeStructs, called only when the program is lowered."""
     devices = config.resolved_devices()
     loop = config.loop_config()
     policy = paper_policy()
-    # the environments' form too: a user's surface (FunctionSurface, GridSurface) is
-    # another program than the built-in Surface the prepared environments carry
-    key = ("run", loop, devices, size, jax.tree.structure(env_shapes),
-           tuple(jax.tree.leaves(env_shapes)), jax.tree.structure(arg_shapes),
+    key = ("run", loop, devices, size, env_form, jax.tree.structure(arg_shapes),
            tuple(jax.tree.leaves(arg_shapes)), cache.model_digest(),
            compile_cache.array_digest(policy))  # fmt: skip
     m = cache.model()
@@ -177,7 +200,7 @@ def _run_program(cache: ProgramCache, config: BatchConfig, size: int, env_shapes
         in_shardings=(repl, repl, repl, batch),
         out_shardings=batch,
     )
-    return key, lambda: fn.lower(*arg_shapes, env_shapes)
+    return key, lambda: fn.lower(*arg_shapes, env_shapes())
 
 
 def _shapes(tree):
@@ -216,15 +239,17 @@ class _Programs:
         self.args = jax.device_put((params, observer, lim), repl)
         t0 = time.perf_counter()
         prep_key, prep_lower = _prepare_program(cache, config, self.size)
-        if env_shapes is None:  # the prepared environments' (a built-in Surface)
-            env_shapes = jax.eval_shape(
-                lambda: environments.make_envs(
-                    cache.model(), jnp.uint32(0), jnp.zeros(self.size, jnp.int32),
-                    kinds=tuple(config.kinds), start_jitter=config.start_jitter,
-                    contact=config.contact, smooth_contact=config.smooth_contact,
-                )
-            )  # fmt: skip
-        run_key, run_lower = _run_program(cache, config, self.size, env_shapes, _shapes(self.args))
+        if env_shapes is None:
+            env_form, lazy_env_shapes = _prepared_envs(cache, config, self.size)
+        else:  # given environments (`evaluate_envs`): their shapes are at hand
+            env_form = (jax.tree.structure(env_shapes), tuple(jax.tree.leaves(env_shapes)))
+
+            def lazy_env_shapes():
+                return env_shapes
+
+        run_key, run_lower = _run_program(
+            cache, config, self.size, env_form, lazy_env_shapes, _shapes(self.args)
+        )
         jobs = {"run": (run_key, run_lower)}
         if prepare:
             jobs["prepare"] = (prep_key, prep_lower)
