@@ -15,8 +15,8 @@ HINGED = tuning.LossConfig.relative_preset().with_overrides(
 
 
 def _at_table1(**rel) -> dict:
-    """Relative terms: every performance term 1 (Table I's value), contact and tank 0."""
-    terms = {t: 1.0 for t in tuning.RELATIVE_FLOORS} | {"contact": 0.0, "tank": 0.0}
+    """Relative terms: every performance term 1 (Table I's value), contact, tank and torque 0."""
+    terms = {t: 1.0 for t in tuning.RELATIVE_FLOORS} | {"contact": 0.0, "tank": 0.0, "torque": 0.0}
     return {t: jnp.asarray(v, jnp.float32) for t, v in (terms | rel).items()}
 
 

@@ -150,18 +150,25 @@ def _numpy_terms(tr, cfg, S_ti_min, S_tf_min):
         force_settled=np.mean((t["f_ext_ee"][settled, 2] - target[settled]) ** 2),
         force_true_settled=np.mean((f_true_z[settled] - target[settled]) ** 2),
         impact=f_true_z[window].max(),
+        torque=np.maximum(np.abs(t["tau_nm"]).max(0) / PANDA_TORQUE_LIMITS_NM
+                          - (1 - cfg.torque_margin), 0).sum(),
     )  # fmt: skip
+
+
+PANDA_TORQUE_LIMITS_NM = np.array([87.0, 87, 87, 87, 12, 12, 12])  # Franka's datasheet
 
 
 @pytest.mark.parametrize("force_target", ["rho_frc", "f_d"])
 def test_loss_terms_match_numpy_reference(force_target):
     rng = np.random.default_rng(SEED)
     tr = _synthetic_traj(rng)
+    tr = dataclasses.replace(tr, tau_nm=6.0 * tr.tau_nm)  # the wrist joints past 12 N m
     params = controller.make_params()
-    cfg = tuning.LossConfig(force_target=force_target, force_settled=2.0, impact=0.5)
+    cfg = tuning.LossConfig(force_target=force_target, force_settled=2.0, impact=0.5, torque=2.0)
     got = jax.jit(lambda t: tuning.loss_terms(t, params, cfg))(tr)
     ref = _numpy_terms(tr, cfg, float(params.S_ti_min_j), float(params.S_tf_min_j))
-    assert ref["tank"] > 0 and ref["alignment"] > 0  # the synthetic data exercises each term
+    # the synthetic data exercises each term
+    assert ref["tank"] > 0 and ref["alignment"] > 0 and ref["torque"] > 0
     assert 0 < np.sum(np.asarray(tr.t_s) >= np.asarray(tr.t_s)[5] + cfg.settle_s) < len(tr.t_s)
     for k in tuning.LossConfig.TERMS:
         np.testing.assert_allclose(float(got[k]), ref[k], rtol=LOSS_RTOL, err_msg=k)

@@ -199,6 +199,20 @@ def test_tuner_config_new_fields_validate_and_old_files_keep_their_meaning():
     assert (cfg.lr_decay, cfg.backtrack, cfg.stratify) == (1.0, None, False)
 
 
+def test_a_run_saved_before_a_loss_field_existed_resumes_with_its_default():
+    """A checkpoint's config without the torque term (added 2026-12-24) is the same run as
+    today's with the term at its default weight 0, and not with another weight."""
+    from vaufic_jax.tuning import checkpoint
+
+    now = tuning.TunerConfig(loss=tuning.LossConfig.relative_preset()).to_json()
+    saved = json.loads(json.dumps(now))
+    del saved["loss"]["torque"], saved["loss"]["torque_margin"]
+    assert checkpoint.resume_key(saved) == checkpoint.resume_key(now)
+    other = json.loads(json.dumps(now))
+    other["loss"]["torque"] = 10.0
+    assert checkpoint.resume_key(saved) != checkpoint.resume_key(other)
+
+
 def test_stratified_scenes_cover_every_kind_and_do_not_depend_on_n():
     from vaufic_jax.scenes import KINDS
 

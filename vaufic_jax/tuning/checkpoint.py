@@ -13,6 +13,7 @@ another configuration is refused with the file, the differing fields and what to
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import pathlib
@@ -27,6 +28,7 @@ import numpy as np
 from vaufic_jax.controller import ControllerParams
 from vaufic_jax.outputs import diff_fields, dumps, fsync_dir, fsync_file, provenance
 from vaufic_jax.tuning.config import TunerConfig
+from vaufic_jax.tuning.loss import LossConfig
 from vaufic_jax.tuning.params import SCHEDULE, Theta, TuningError, params_json, to_params
 
 FILES = ("params.json", "state.npz")
@@ -98,6 +100,8 @@ def resume_key(config_json: dict[str, Any]) -> dict[str, Any]:
     """A configuration without the fields a resume may change (`RESUMABLE`)."""
     d = json.loads(json.dumps(config_json))
     d.pop("steps", None)
+    if isinstance(d.get("loss"), dict):  # loss fields added since take their defaults
+        d["loss"] = dataclasses.asdict(LossConfig.from_dict(d["loss"]))
     d.get("estimator", {}).pop("autodiff", None)
     if d.get("schedule") is None:  # runs without a schedule, before the field existed too
         d.pop("schedule", None)

@@ -219,7 +219,7 @@ def paired(before: dict[str, Any], after: dict[str, Any]) -> dict[str, Any]:
     """Per metric, the spread of after - before over the same environments (`evaluate`
     outputs) and in how many environments it fell."""
     out = {}
-    for k in before["per_env"][0]:
+    for k in [k for k in before["per_env"][0] if k in after["per_env"][0]]:  # older files
         d = np.array(
             [b[k] - a[k] for a, b in zip(before["per_env"], after["per_env"], strict=True)]
         )

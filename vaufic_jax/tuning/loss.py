@@ -40,6 +40,12 @@ Terms (per environment; `LossConfig` holds the weights):
                         (force_true_rmse_settled_n)
     impact     the peak true normal force f_true_ee z within `settle_s` of the first
                contact [N] (impact_peak_n; the recorded samples, every record_every steps)
+    torque     sum over the joints of max(0, peak |tau_j| / limit_j - (1 - torque_margin)),
+               the commanded torques on the recorded samples against
+               `robot.JOINT_TORQUE_LIMITS_NM` (what the batch's `ok_torque_limits` checks;
+               a real Panda stops past them). Absolute in either form (0 at Table I);
+               weight 0 by default (added 2026-12-24: a schedule run failed 16 of 256
+               sampled curvatures by these limits alone, docs/tuning.md)
 The first-contact time is read from the trajectory's contact mask (stop-gradient), so the
 windows move with the gains but are not differentiated through.
 Weights of the absolute form, `LossConfig()` (the tuner's default until 2026-12-15; the
@@ -84,7 +90,7 @@ from typing import Any
 import jax
 import jax.numpy as jnp
 
-from vaufic_jax import metrics, rollout
+from vaufic_jax import metrics, robot, rollout
 from vaufic_jax.controller import ControllerParams
 from vaufic_jax.policy import WipingPolicy, paper_policy
 from vaufic_jax.tuning.params import Theta, TuningError, to_params
@@ -113,10 +119,12 @@ class LossConfig:
     impact_hinge: float = 0.0  # per unit of impact / Table I's above 1 - hinge_margin
     alignment_hinge: float = 0.0  # per unit of alignment / Table I's above 1 - hinge_margin
     hinge_margin: float = 0.0  # the hinges start this fraction below Table I's value
+    torque: float = 0.0  # per unit of peak |tau_j| / limit_j above 1 - torque_margin, summed
+    torque_margin: float = 0.05  # the torque term starts this fraction below the limits
 
     TERMS = (
         "force", "motion", "path", "alignment", "contact", "tank",
-        "force_settled", "force_true_settled", "impact",
+        "force_settled", "force_true_settled", "impact", "torque",
     )  # fmt: skip
     HINGES = (("impact_hinge", "impact"), ("alignment_hinge", "alignment"))  # (weight, term)
 
@@ -156,6 +164,8 @@ class LossConfig:
                 raise TuningError(f"{h} is relative to Table I's term: it needs relative=True")
         if not (math.isfinite(self.hinge_margin) and 0 <= self.hinge_margin < 1):
             raise TuningError(f"hinge_margin must be in [0, 1), got {self.hinge_margin}")
+        if not (math.isfinite(self.torque_margin) and 0 <= self.torque_margin < 1):
+            raise TuningError(f"torque_margin must be in [0, 1), got {self.torque_margin}")
         return self
 
     @classmethod
@@ -257,6 +267,10 @@ def loss_terms(
         relu2(params.S_ti_min_j + cfg.tank_margin_j - traj.S_ti_j)
         + relu2(params.S_tf_min_j + cfg.tank_margin_j - traj.S_tf_j)
     )
+    # Torque: each joint's peak commanded |tau| over its limit (the batch's ok_torque_limits
+    # on the same recorded samples), past 1 - torque_margin.
+    peak = jnp.max(jnp.abs(traj.tau_nm), axis=0) / jnp.asarray(robot.JOINT_TORQUE_LIMITS_NM)
+    torque = jnp.sum(jnp.maximum(peak - (1.0 - cfg.torque_margin), 0.0))
     return {
         "force": force,
         "motion": motion,
@@ -267,6 +281,7 @@ def loss_terms(
         "force_settled": force_settled,
         "force_true_settled": force_true_settled,
         "impact": impact,
+        "torque": torque,
     }
 
 
