@@ -553,8 +553,8 @@ def test_two_processes_give_one_process_rows(run4, tmp_path):
     env = dict(os.environ, VAUFIC_CPU_DEVICES="1")
     proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900, cwd=ROOT)
     if proc.returncode != 0 and TEARDOWN_ABORT in proc.stderr:
-        # The runtime's teardown aborted a process after the run (2 of 4 fresh-clone CI runs
-        # on 2026-12-24, not understood: docs/distributed.md, "Not done"): once more, afresh.
+        # The runtime's teardown aborted a process after the run (twice in the four CI runs
+        # of 2026-12-24, not understood: docs/distributed.md, "Not done"): once more, afresh.
         shutil.rmtree(tmp_path)
         proc = subprocess.run(cmd, capture_output=True, text=True, env=env, timeout=900, cwd=ROOT)
     assert proc.returncode == 0, proc.stderr[-3000:]
