@@ -161,10 +161,15 @@ def anchor_ok(history: list[dict], n_envs: int) -> np.ndarray:
     """(n_envs,) bool: the curvatures that succeeded at the last accepted entry, those that
     a step must keep (module doc, backtracking). A history written before `env_ok` was
     recorded: every curvature (the rule of then)."""
-    accepted = [h for h in history if h["accepted"]]
-    if not accepted or "env_ok" not in accepted[-1]:
+    last = last_accepted(history)
+    if last is None or "env_ok" not in last:
         return np.ones(n_envs, bool)
-    return np.asarray(accepted[-1]["env_ok"], bool)
+    return np.asarray(last["env_ok"], bool)
+
+
+def last_accepted(history: list[dict]) -> dict | None:
+    """The last accepted history entry (the backtracking's anchor), or None."""
+    return next((h for h in reversed(history) if h["accepted"]), None)
 
 
 def tune_adam(
@@ -284,8 +289,7 @@ def tune_adam(
             bar.update(1)
     if bar is not None:
         bar.close()
-    accepted = [h for h in history if h["accepted"]]
-    best = accepted[-1] if cfg.backtrack is not None and accepted else best_entry(history)
+    best = (last_accepted(history) if cfg.backtrack is not None else None) or best_entry(history)
     best_params = params_from_values(best["params"]) if best else to_params(theta, base)
     return TuneResult(
         theta, to_params(theta, base), history, compile_s, step0,

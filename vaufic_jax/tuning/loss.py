@@ -162,10 +162,10 @@ class LossConfig:
                 raise TuningError(f"loss weight {h} must be finite and >= 0, got {w}")
             if w > 0 and not self.relative:
                 raise TuningError(f"{h} is relative to Table I's term: it needs relative=True")
-        if not (math.isfinite(self.hinge_margin) and 0 <= self.hinge_margin < 1):
-            raise TuningError(f"hinge_margin must be in [0, 1), got {self.hinge_margin}")
-        if not (math.isfinite(self.torque_margin) and 0 <= self.torque_margin < 1):
-            raise TuningError(f"torque_margin must be in [0, 1), got {self.torque_margin}")
+        for name in ("hinge_margin", "torque_margin"):
+            m = getattr(self, name)
+            if not (math.isfinite(m) and 0 <= m < 1):
+                raise TuningError(f"{name} must be in [0, 1), got {m}")
         return self
 
     @classmethod
